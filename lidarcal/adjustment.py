@@ -92,28 +92,48 @@ class NormalEquations:
     clusters: Dict[tuple, Tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
     groups: Dict[str, GroupStats] = field(default_factory=dict)
     R: np.ndarray = field(default_factory=lambda: np.zeros(M))
+    scores: Dict[tuple, np.ndarray] = field(default_factory=dict)
 
     @classmethod
-    def from_pairs(cls, g: np.ndarray, l: np.ndarray, w: np.ndarray, cluster: Optional[np.ndarray],
-                   group: str, a2: Optional[np.ndarray] = None) -> "NormalEquations":
+    def from_pairs(cls, g, l: np.ndarray, w: np.ndarray, cluster: Optional[np.ndarray],
+                   group: str, a2: Optional[np.ndarray] = None,
+                   resid: Optional[np.ndarray] = None) -> "NormalEquations":
         """Sums of scalar pairs ``l = g.x`` with weights ``w`` (Habib Eq. 25 after the rank-1
-        reduction). ``g`` is (n, P) with the 8 bias columns first; ``cluster`` (n,) int labels
+        reduction). ``g`` is (n, P) with the 8 bias columns first, dense or a scipy.sparse
+        matrix (nuisance columns touch few parameters per pair); ``cluster`` (n,) int labels
         or None; ``a2`` (n, 8): squared 3D column norms of each pair's A (the parameter's full
-        effect), whose weighted sum ``R`` is the reference of the visibility test.
+        effect), whose weighted sum ``R`` is the reference of the visibility test; ``resid``
+        (n,): residuals ``l - g.x`` at the current estimate, whose per-cluster scores
+        ``sum w r g`` (all P columns) feed the cluster-robust covariance with nuisances.
         """
+        import scipy.sparse as sp
+
         l = np.asarray(l, float).reshape(-1)
-        g = np.asarray(g, float)
-        P = g.shape[-1] if g.ndim == 2 else M
-        g = g.reshape(l.size, P)
         w = np.asarray(w, float).reshape(-1)
+        sparse = sp.issparse(g)
+        if sparse:
+            g = g.tocsr()
+            P = g.shape[1]
+        else:
+            g = np.asarray(g, float)
+            P = g.shape[-1] if g.ndim == 2 else M
+            g = g.reshape(l.size, P)
         ne = cls(N=np.zeros((P, P)), b=np.zeros(P))
-        gm = g[:, :M]
         if l.size == 0:
             ne.groups[group] = GroupStats()
             return ne
-        gw = g * w[:, None]
-        ne.N = gw.T @ g
-        ne.b = gw.T @ l
+        if sparse:
+            gm = g[:, :M].toarray()
+            gw_s = sp.diags(w) @ g
+            ne.N = np.asarray((g.T @ gw_s).todense())
+            ne.b = np.asarray(gw_s.T @ l).reshape(P)
+            gwm = gm * w[:, None]
+        else:
+            gm = g[:, :M]
+            gw = g * w[:, None]
+            ne.N = gw.T @ g
+            ne.b = gw.T @ l
+            gwm = gw[:, :M]
         ne.lpl = float(np.sum(w * l * l))
         ne.q = int(np.count_nonzero(w > 0))
         if cluster is not None:
@@ -122,11 +142,16 @@ class NormalEquations:
             # per-cluster sums without a point loop: sort by label and reduce segments
             order = np.argsort(inv, kind="stable")
             starts = np.searchsorted(inv[order], np.arange(nc))
-            gwm = gw[order][:, :M]
-            outer = gwm[:, :, None] * gm[order][:, None, :]
+            outer = gwm[order][:, :, None] * gm[order][:, None, :]
             Nc = np.add.reduceat(outer, starts, axis=0)
-            bc = np.add.reduceat(gwm * l[order][:, None], starts, axis=0)
+            bc = np.add.reduceat(gwm[order] * l[order][:, None], starts, axis=0)
             ne.clusters = {(group, int(lab)): (Nc[i], bc[i]) for i, lab in enumerate(labels)}
+            if resid is not None:
+                wr = w * np.asarray(resid, float).reshape(-1)
+                C = sp.csr_matrix((wr, (inv, np.arange(l.size))), shape=(nc, l.size))
+                S = C @ g
+                S = S.toarray() if sp.issparse(S) else np.asarray(S)
+                ne.scores = {(group, int(lab)): S[i] for i, lab in enumerate(labels)}
         ne.groups[group] = GroupStats(int(l.size), float(np.sum(l * l)), gm.T @ l, gm.T @ gm)
         if a2 is not None:
             ne.R = (np.asarray(a2, float).reshape(-1, M) * w[:, None]).sum(axis=0)
@@ -149,8 +174,11 @@ class NormalEquations:
         groups = dict(self.groups)
         for key, gs in other.groups.items():
             groups[key] = groups[key] + gs if key in groups else gs
+        scores = dict(self.scores)
+        for key, sc in other.scores.items():
+            scores[key] = scores[key] + sc if key in scores else sc
         return NormalEquations(self.N + other.N, self.b + other.b, self.lpl + other.lpl,
-                               self.q + other.q, clusters, groups, self.R + other.R)
+                               self.q + other.q, clusters, groups, self.R + other.R, scores)
 
     __radd__ = __add__
 
@@ -179,17 +207,23 @@ class Solution:
     clusters: int
     inflation: np.ndarray  # (8,) reported sigma / sigma0-N^-1 sigma without nuisances
     nuisance: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    sigma_model: np.ndarray = field(default_factory=lambda: np.zeros(M))   # from the (augmented) model
+    sigma_robust: np.ndarray = field(default_factory=lambda: np.zeros(M))  # cluster-robust (0: none)
 
 
 def solve(ne: NormalEquations, solved: Sequence[bool], fixed_values=None,
           robust_covariance: bool = True, prior: Optional[np.ndarray] = None) -> Solution:
     """Habib Eq. 25, 26, 28 on the ``solved`` bias parameters; the others are held at ``fixed_values``.
 
-    ``prior`` (P - 8,): weights (1 / sigma^2, same units as the pair weights) of zero-mean
-    pseudo-observations of the nuisance parameters that follow the 8 biases in ``ne``
-    (per-strip trajectory errors, see :mod:`lidarcal.calibration`). With nuisances the reported
-    covariance is ``sigma0^2 (N + Pi)^-1`` (bias block); without, the cluster-robust one (module
-    docstring); ``covariance_formal`` is always ``sigma0^2 N^-1`` of the biases alone.
+    ``prior`` (P - 8,) weights (1 / sigma^2, same units as the pair weights) or a (P - 8, P - 8)
+    precision matrix of zero-mean pseudo-observations of the nuisance parameters that follow
+    the 8 biases in ``ne`` (trajectory errors, see :mod:`lidarcal.calibration`). With nuisances
+    the reported covariance has the correlations of ``max(sigma0, 1)^2 (N + Q)^-1`` (bias
+    block) and per parameter the larger of its sigma and the cluster-robust one of the
+    augmented system, ``(N + Q)^-1 (sum_j s_j s_j^T J/(J-1) + Q) (N + Q)^-1`` with ``s_j`` the
+    scores of cluster j (``ne.scores``): valid when the nuisance model leaves correlated errors
+    behind. Without nuisances the cluster-robust one of the module docstring;
+    ``covariance_formal`` is always ``sigma0^2 N^-1`` of the biases alone.
 
     Raises :class:`DegenerateError` when the reduced normal matrix is singular or q <= m.
     """
@@ -225,11 +259,15 @@ def solve(ne: NormalEquations, solved: Sequence[bool], fixed_values=None,
     bb = ne.b[idx] - ne.N[np.ix_(idx, fix_idx)] @ fixed[fix_idx]
     Nb_inv = _inv(Nb)
     if n_nui:
-        if prior is None or np.asarray(prior).size != n_nui:
-            raise ValueError("prior weights are needed for every nuisance parameter")
+        Q = None if prior is None else np.asarray(prior, float)
+        if Q is None or Q.shape not in ((n_nui,), (n_nui, n_nui)):
+            raise ValueError("prior weights (a vector) or a prior precision matrix are needed for "
+                             "every nuisance parameter")
+        if Q.ndim == 1:
+            Q = np.diag(Q)
         full = np.concatenate([idx, M + np.arange(n_nui)])
         Nf = ne.N[np.ix_(full, full)].copy()
-        Nf[m:, m:] += np.diag(np.asarray(prior, float))
+        Nf[m:, m:] += Q
         bf = ne.b[full] - ne.N[np.ix_(full, fix_idx)] @ fixed[fix_idx]
         Nf_inv = _inv(Nf)
         xf = Nf_inv @ bf
@@ -237,16 +275,35 @@ def solve(ne: NormalEquations, solved: Sequence[bool], fixed_values=None,
         x_all[:M] = fixed
         x_all[full] = xf
         # redundancy: q pairs + n_nui pseudo-observations - (m + n_nui) unknowns (Habib Eq. 28)
-        epe = ne.epe(x_all) + float(np.sum(np.asarray(prior) * xf[m:] ** 2))
+        epe = ne.epe(x_all) + float(xf[m:] @ Q @ xf[m:])
         sigma0 = float(np.sqrt(max(epe, 0.0) / (ne.q - m)))
         delta = x_all[:M].copy()
+        model = max(sigma0, 1.0) ** 2 * Nf_inv[:m, :m]
+        sig = np.sqrt(np.diag(model))
+        s_model, s_rob = np.zeros(M), np.zeros(M)
+        s_model[idx] = sig
+        J = len(ne.scores)
+        if robust_covariance and J > m + 1:
+            # cluster-robust covariance of the augmented system: the scores of the pairs (per
+            # cluster, at the previous iteration's estimate) plus the prior's own information
+            meat = np.zeros((full.size, full.size))
+            for sc in ne.scores.values():
+                v = sc[full]
+                meat += np.outer(v, v)
+            meat *= J / (J - 1.0)
+            meat[m:, m:] += Q
+            sand = (Nf_inv @ meat @ Nf_inv)[:m, :m]
+            s_rob[idx] = np.sqrt(np.clip(np.diag(sand), 0, None))
+            sig = np.maximum(sig, s_rob[idx])
+        # the model's correlations (stable, positive definite) with the larger of both sigmas
+        ms = np.sqrt(np.diag(model))
         cov = np.zeros((M, M))
-        cov[np.ix_(idx, idx)] = max(sigma0, 1.0) ** 2 * Nf_inv[:m, :m]
+        cov[np.ix_(idx, idx)] = model / np.outer(ms, ms) * np.outer(sig, sig)
         cov_f = np.zeros((M, M))
         cov_f[np.ix_(idx, idx)] = sigma0 ** 2 * Nb_inv
         infl = np.ones(M)
         infl[idx] = np.sqrt(np.diag(cov)[idx] / np.maximum(np.diag(cov_f)[idx], 1e-300))
-        return Solution(delta, cov, cov_f, sigma0, ne.q, m, solved, 0, infl, x_all[M:])
+        return Solution(delta, cov, cov_f, sigma0, ne.q, m, solved, J, infl, x_all[M:], s_model, s_rob)
     xr = Nb_inv @ bb
     delta = fixed.copy()
     delta[idx] = xr
@@ -271,7 +328,12 @@ def solve(ne: NormalEquations, solved: Sequence[bool], fixed_values=None,
         corr = sand / np.sqrt(np.outer(s_diag, s_diag))
         cov[np.ix_(idx, idx)] = corr * np.outer(sig, sig)
         infl[idx] = np.sqrt(np.diag(cov)[idx] / np.maximum(f_diag, 1e-300))
-    return Solution(delta, cov, cov_f, sigma0, ne.q, m, solved, J, infl)
+        s_rob = np.zeros(M)
+        s_rob[idx] = np.sqrt(s_diag)
+    else:
+        s_rob = np.zeros(M)
+    return Solution(delta, cov, cov_f, sigma0, ne.q, m, solved, J, infl, np.zeros(0),
+                    np.sqrt(np.clip(np.diag(cov_f), 0, None)), s_rob)
 
 
 def correlation(cov: np.ndarray) -> np.ndarray:

@@ -41,9 +41,9 @@ from scipy.spatial import cKDTree
 from . import __version__
 from .adjustment import (NormalEquations, analyse, correlation, robust_scale, solve, tukey_weights)
 from .biasmodel import ANGLE_PARAMS, ARCSEC, PARAM_NAMES, PARAM_UNITS, correction, design_matrix
-from .correspondence import make_tiles, overlap_fraction, point_to_patch, tile_groups
+from .correspondence import make_tiles, overlap_fraction, point_to_patch, tile_groups, triangulate
 from .pairs import parse_pairs, relation
-from .trajectory import point_geometry
+from .trajectory import Geometry, point_geometry
 from .errors import DegenerateError, InputError
 from .io.atomic import atomic_write_json
 from .progress import check, tick
@@ -68,7 +68,7 @@ DEFAULTS = {
     "iterations": 8,
     "tol": 0.1,                # stop when every change is below tol * sigma
     "robust": True,
-    "cluster_seconds": 2.0,      # s, time blocks of the cluster-robust covariance
+    "cluster_seconds": 5.0,      # s, time blocks of the cluster-robust covariance
     "sigma_control": 0.03,       # m, a-priori precision of control heights
     "workers": 2,
     "seed": 0,
@@ -79,7 +79,9 @@ DEFAULTS = {
     "last_returns": True,        # correspondences on last returns only
     "exclude_classes": (4, 5, 7, 18),  # LAS medium/high vegetation and noise
     "nuisance": True,            # per-strip trajectory errors as nuisance parameters (honest sigmas)
-    "nuisance_seconds": 10.0,    # nuisance segment length along a strip (s); 0: one set per strip
+    "nuisance_seconds": 3.0,     # s, node spacing of the Gauss-Markov nuisances; 0: one set per strip
+    "position_tau_s": 30.0,      # s, correlation time of the GNSS position errors (first-order GM)
+    "attitude_tau_s": 60.0,      # s, correlation time of the INS attitude errors
     "attitude_sigma_deg": (0.0025, 0.0025, 0.005),  # roll, pitch, heading (POS AV 610 class)
     "position_sigma_m": (0.02, 0.02, 0.03),         # E, N, U nuisance priors; 0 = not a nuisance
     "vertical_nuisance": True,   # per-strip vertical shift nuisance ('auto': only without control)
@@ -219,23 +221,48 @@ def fast_geometry(xyz, t, trajectory, dt: float = 0.5, step: float = 0.01, time_
 
 
 def apply_calibration(strip, trajectory, result: CalibrationResult, dt: Optional[float] = None,
-                      return_geometry: bool = False):
+                      return_geometry: bool = False, workers: int = 2, chunk: int = 250_000):
     """Habib Eq. 13 on every point of ``strip``: returns ``(xyz_corrected (N,3), correction (N,3))``
     (and the per-point :class:`lidarcal.trajectory.Geometry` when ``return_geometry``).
 
     ``correction = A(x, z, k, beta) @ delta_hat`` with x, z, k, beta from the trajectory
     (conventions Section 1, :func:`fast_geometry`); ``xyz_corrected = xyz - correction``.
-    The strip is not modified. Raises :class:`lidarcal.errors.TimeSpanError` when the
-    trajectory does not cover the points or the time systems differ.
+    The points are processed in chunks of ``chunk`` on ``workers`` threads (numpy releases the
+    GIL; the result does not depend on either). The strip is not modified. Raises
+    :class:`lidarcal.errors.TimeSpanError` when the trajectory does not cover the points or
+    the time systems differ.
     """
     if dt is None:
         dt = float(result.options.get("dt", DEFAULTS["dt"]))
-    geom = fast_geometry(strip.xyz, strip.require_time(), trajectory, dt=dt,
-                         time_system=strip.time_system)
-    corr = correction(geom, result.delta)
+    xyz_in, t = strip.xyz, strip.require_time()
+    trajectory.check_covers(t, time_system=strip.time_system)
+    trajectory._sample_lines(dt)            # the local lines, fitted once before the threads
+    n = xyz_in.shape[0]
+    out = np.empty((n, 3))
+    corr = np.empty((n, 3))
+    geoms = {}
+
+    def _part(a):
+        b = min(a + chunk, n)
+        g = point_geometry(xyz_in[a:b], t[a:b], trajectory, dt=dt, check=False)
+        c = correction(g, result.delta)
+        corr[a:b] = c
+        np.subtract(xyz_in[a:b], c, out=out[a:b])
+        if return_geometry:
+            geoms[a] = g
+
+    starts = range(0, n, max(1, int(chunk)))
+    if workers > 1 and n > chunk:
+        with cf.ThreadPoolExecutor(max_workers=int(workers)) as ex:
+            list(ex.map(_part, starts))
+    else:
+        for a in starts:
+            _part(a)
     if return_geometry:
-        return strip.xyz - corr, corr, geom
-    return strip.xyz - corr, corr
+        geom = Geometry.concatenate(geoms[a] for a in sorted(geoms)) if geoms else \
+            point_geometry(xyz_in, t, trajectory, dt=dt, check=False)
+        return out, corr, geom
+    return out, corr
 
 
 # --------------------------------------------------------------------------------------------
@@ -253,7 +280,9 @@ class _StripData:
     geom: object         # Geometry of the used points
     heading: float       # circular mean of k
     used: np.ndarray
-    seg: Optional[np.ndarray] = None   # global nuisance-segment index of every used point
+    node: Optional[np.ndarray] = None   # global nuisance node before every used point
+    node1: Optional[np.ndarray] = None  # and after it (the same for one node per strip)
+    frac: Optional[np.ndarray] = None   # linear interpolation weight of ``node1``
 
     def local(self, gidx):
         return np.searchsorted(self.used, gidx)
@@ -308,7 +337,8 @@ def _options(options: dict) -> dict:
     opts.update(options)
     if opts["normal"] not in ("plane", "triangle"):
         raise InputError("normal must be 'plane' or 'triangle'")
-    for key in ("max_distance", "max_edge", "tile_size", "cluster_seconds", "dt"):
+    for key in ("max_distance", "max_edge", "tile_size", "cluster_seconds", "dt", "position_tau_s",
+                "attitude_tau_s"):
         if not float(opts[key]) > 0:
             raise InputError(f"option {key} must be positive (got {opts[key]})")
     opts["attitude_sigma_deg"] = [float(v) for v in opts["attitude_sigma_deg"]]
@@ -329,23 +359,73 @@ def _linear_field(xyz, values):
     return lambda p: np.column_stack([np.ones(p.shape[0]), p - mu]) @ coef
 
 
+def _control_field(surf, corr, ctrl_xyz, delta, cache=None, k: int = 16):
+    """The strip's correction at each control point: mean of its ``k`` nearest strip points'
+    (the correction field is smooth, so this is exact to well under a millimetre)."""
+    if not np.any(delta):
+        return 0.0
+    tree = getattr(cache, "tree2", None)
+    if tree is None:
+        tree = cKDTree(surf[:, :2])
+        if cache is not None:
+            cache.tree2 = tree
+    k = min(k, surf.shape[0])
+    _, nn = tree.query(ctrl_xyz[:, :2], k=k)
+    nn = nn.reshape(ctrl_xyz.shape[0], k)
+    return corr[nn].mean(axis=1)
+
+
 def _search_opts(opts):
     return dict(max_distance=opts["max_distance"], max_edge=opts["max_edge"], normal=opts["normal"],
                 k_plane=opts["k_plane"], max_roughness=opts["max_roughness"], tilt_snr=opts["tilt_snr"])
 
 
-def _nuisance_rows(n_strips, s_index, normal, gs, sign, P):
-    """Nuisance columns of a strip's trajectory segment: ground shift (the normal) and attitude
-    (A^T n of dw, dphi, dk). ``s_index``: the segment of every row (or one for all rows)."""
+def _nuisance_block(d: "_StripData", rows, normal, gs, sign, n_nui):
+    """Sparse nuisance columns of pairs on strip ``d`` (``rows``: local indices of its points).
+
+    The strip's trajectory errors are sampled at nodes and interpolated linearly in time
+    (weights ``1 - frac`` and ``frac``); per node six columns: ground shift E, N, U (the patch
+    normal) and pitch, roll, heading (``A^T n`` of dw, dphi, dk: an INS attitude error moves a
+    point like a boresight error at that instant)."""
+    import scipy.sparse as sp
+
     nrow = normal.shape[0]
-    out = np.zeros((nrow, P - M))
-    rows = np.arange(nrow)
-    o = np.broadcast_to(6 * np.asarray(s_index, np.int64), (nrow,))
-    for j in range(3):
-        out[rows, o + j] = sign * normal[:, j]
-    for j, c in enumerate(_NUI_COLS):
-        out[rows, o + 3 + j] = sign * gs[:, c]
-    return out
+    eff = np.column_stack([normal, gs[:, _NUI_COLS[0]], gs[:, _NUI_COLS[1]], gs[:, _NUI_COLS[2]]]) * sign
+    f1 = d.frac[rows]
+    r = np.repeat(np.arange(nrow), 6)
+    c = np.arange(6)
+    m0 = sp.csr_matrix(((eff * (1.0 - f1)[:, None]).ravel(),
+                        (r, (6 * d.node[rows][:, None] + c).ravel())), shape=(nrow, n_nui))
+    m1 = sp.csr_matrix(((eff * f1[:, None]).ravel(),
+                        (r, (6 * d.node1[rows][:, None] + c).ravel())), shape=(nrow, n_nui))
+    return m0 + m1
+
+
+def _with_nuisances(g, blocks):
+    import scipy.sparse as sp
+
+    nui = blocks[0]
+    for b in blocks[1:]:
+        nui = nui + b
+    return sp.hstack([sp.csr_matrix(g), nui], format="csr")
+
+
+def gauss_markov_precision(n_nodes: int, step: float, sigma: float, tau: float) -> np.ndarray:
+    """Precision matrix of a stationary first-order Gauss-Markov process (standard deviation
+    ``sigma``, correlation time ``tau``) sampled at ``n_nodes`` nodes ``step`` apart:
+    ``x_1 ~ N(0, sigma^2)``, ``x_{i+1} = rho x_i + w``, ``rho = exp(-step / tau)``,
+    ``w ~ N(0, sigma^2 (1 - rho^2))``: tridiagonal, its inverse is ``sigma^2 rho^|i-j|``."""
+    Q = np.zeros((n_nodes, n_nodes))
+    if n_nodes == 1 or step <= 0:
+        Q[:] = 1.0 / sigma ** 2 if n_nodes == 1 else 0.0
+        return Q
+    rho = float(np.exp(-step / tau))
+    c = 1.0 / (sigma ** 2 * (1.0 - rho ** 2))
+    i = np.arange(n_nodes)
+    Q[i, i] = c * (1.0 + rho ** 2)
+    Q[0, 0] = Q[-1, -1] = c
+    Q[i[:-1], i[1:]] = Q[i[1:], i[:-1]] = -c * rho
+    return Q
 
 
 def _pair_tile_task(sa: _StripData, sb: _StripData, ca, cb, tile, cache: _TileCache, group,
@@ -358,7 +438,7 @@ def _pair_tile_task(sa: _StripData, sb: _StripData, ca, cb, tile, cache: _TileCa
     lb = sb.local(tile.idx_b)
     surf = sb.xyz[lb]
     if cache.tin is None:
-        from scipy.spatial import Delaunay, QhullError
+        from scipy.spatial import QhullError
         # TIN on at most tin_points of S2 (about 4 per S1 point), plane fits on all of them
         cap = max(int(opts["tin_points"]), 4 * la.size)
         if lb.size > cap:
@@ -367,7 +447,7 @@ def _pair_tile_task(sa: _StripData, sb: _StripData, ca, cb, tile, cache: _TileCa
         else:
             cache.tin_idx = np.arange(lb.size)
         try:
-            cache.tin = Delaunay(surf[cache.tin_idx, :2])
+            cache.tin = triangulate(surf[cache.tin_idx, :2])
         except (QhullError, ValueError):
             cache.tin = False
         cache.tree = cKDTree(surf)
@@ -395,11 +475,9 @@ def _pair_tile_task(sa: _StripData, sb: _StripData, ca, cb, tile, cache: _TileCa
         l = l - g[:, 6] * delta[6]
         g[:, 6] = 0.0
     if P > M:
-        g = np.hstack([g, _nuisance_rows(n_strips, sa.seg[ia], cor.normal, gA, 1.0, P)
-                       + _nuisance_rows(n_strips, sb.seg[ib], cor.normal, gB, -1.0, P)])
-        cluster = None
-    else:
-        cluster = np.floor(sa.t[ia] / opts["cluster_seconds"]).astype(np.int64)
+        g = _with_nuisances(g, [_nuisance_block(sa, ia, cor.normal, gA, 1.0, P - M),
+                                _nuisance_block(sb, ib, cor.normal, gB, -1.0, P - M)])
+    cluster = np.floor(sa.t[ia] / opts["cluster_seconds"]).astype(np.int64)
     resid = l - g @ xfull                    # residual with biases and strip errors removed
     w = np.full(l.size, 1.0 / scale ** 2)
     if opts["robust"] and iteration > 0 and resid.size:
@@ -407,18 +485,31 @@ def _pair_tile_task(sa: _StripData, sb: _StripData, ca, cb, tile, cache: _TileCa
     a2 = ((AA - AB) ** 2).sum(axis=1)
     if not opts["dr_from_strips"]:
         a2[:, 6] = 0.0
-    ne = NormalEquations.from_pairs(g, l, w, cluster, group, a2=a2)
+    ne = NormalEquations.from_pairs(g, l, w, cluster, group, a2=a2,
+                                    resid=resid if P > M else None)
     return ne, resid, cor.stats, ga.beta[ia]
 
 
 def _control_task(si: int, sd: _StripData, cs, ctrl_xyz, near_local, delta, scale, opts, P, n_strips,
-                  xfull):
-    """Habib Eq. 12 pairs of control points with the TIN patches of one strip."""
+                  xfull, cache: Optional[_TileCache] = None):
+    """Habib Eq. 12 pairs of control points with the TIN patches of one strip (TIN and kd-tree
+    on the strip's biased points, built once in ``cache``; the control is carried into that
+    frame by the strip's local correction field, as in :class:`_TileCache`)."""
     if near_local.size < 3:
         return None
     surf = sd.xyz[near_local]
-    field_b = _linear_field(surf, cs[near_local]) if np.any(delta) else (lambda p: 0.0)
-    cor = point_to_patch(ctrl_xyz + field_b(ctrl_xyz), surf, **_search_opts(opts))
+    cache = cache if cache is not None else _TileCache()
+    if cache.tin is None:
+        from scipy.spatial import QhullError
+        try:
+            cache.tin = triangulate(surf[:, :2])
+        except (QhullError, ValueError):
+            cache.tin = False
+        cache.tree = cKDTree(surf)
+    if cache.tin is False:
+        return None
+    cor = point_to_patch(ctrl_xyz + _control_field(surf, cs[near_local], ctrl_xyz, delta, cache), surf,
+                         tin=cache.tin, tree=cache.tree, **_search_opts(opts))
     if cor.n == 0:
         return None
     ib = near_local[cor.idx_b]
@@ -429,7 +520,7 @@ def _control_task(si: int, sd: _StripData, cs, ctrl_xyz, near_local, delta, scal
     l = np.einsum("ni,ni->n", ctrl_xyz[cor.idx_a] - cor.anchor, cor.normal)
     w = np.full(l.size, 1.0 / (opts["sigma_control"] ** 2 + scale ** 2 / 2.0))
     if P > M:
-        g = np.hstack([g, _nuisance_rows(n_strips, sd.seg[ib], cor.normal, gB, -1.0, P)])
+        g = _with_nuisances(g, [_nuisance_block(sd, ib, cor.normal, gB, -1.0, P - M)])
     resid = l - g @ xfull
     return g, l, w, cor.idx_a, resid, (AB ** 2).sum(axis=1)
 
@@ -593,23 +684,32 @@ def calibrate(strips, trajectory, control=None, pairs="auto", params=None, progr
     if forced is not None:
         cands = forced.copy()
 
-    # --- nuisance parameters: per-strip trajectory errors with priors --------------------------
-    # Decision: GNSS/INS errors are Gauss-Markov with correlation times of tens of seconds, so
-    # they drift within a strip; each strip is cut into segments of ``nuisance_seconds`` of
-    # flight time, each with its own six nuisances (0 or None: one set per strip).
-    seg_len = opts.get("nuisance_seconds") or 0.0
-    n_seg_total = 0
-    strip_segs = []
+    # --- nuisance parameters: the trajectory errors as a Gauss-Markov process ----------------
+    # Decision: GNSS/INS errors are first-order Gauss-Markov processes with correlation times of
+    # tens of seconds (as POS error models and the simulator have them), independent between
+    # strips (minutes of turn apart). Each strip's six errors (E, N, U shift, pitch, roll,
+    # heading) are sampled at nodes at most ``nuisance_seconds`` apart and interpolated
+    # linearly; their prior is the exact GM precision of the nodes (``gauss_markov_precision``),
+    # so neighbouring nodes are tied together as strongly as the process ties them.
+    node_dt = float(opts.get("nuisance_seconds") or 0.0)
+    n_node = 0
+    strip_nodes = []
     for d in data:
         t0s = float(d.t.min()) if d.t.size else 0.0
         span = (float(d.t.max()) - t0s) if d.t.size else 0.0
-        k = max(1, int(np.ceil(span / seg_len))) if seg_len > 0 else 1
-        local = np.clip(np.floor((d.t - t0s) / seg_len).astype(np.int64), 0, k - 1) if seg_len > 0 \
-            else np.zeros(d.t.size, np.int64)
-        d.seg = n_seg_total + local
-        strip_segs.append((n_seg_total, k))
-        n_seg_total += k
-    P = M + (6 * n_seg_total if opts["nuisance"] else 0)
+        k = max(2, int(np.ceil(span / node_dt)) + 1) if node_dt > 0 and span > 0 else 1
+        step = span / (k - 1) if k > 1 else 0.0
+        if k > 1:
+            f = (d.t - t0s) / step
+            j = np.clip(np.floor(f).astype(np.int64), 0, k - 2)
+            d.frac = np.clip(f - j, 0.0, 1.0)
+            d.node, d.node1 = n_node + j, n_node + j + 1
+        else:
+            d.frac = np.zeros(d.t.size)
+            d.node = d.node1 = np.full(d.t.size, n_node, np.int64)
+        strip_nodes.append((n_node, k, step))
+        n_node += k
+    P = M + (6 * n_node if opts["nuisance"] else 0)
     prior = None
     if opts["nuisance"]:
         att = np.radians(opts["attitude_sigma_deg"])        # roll, pitch, heading
@@ -618,8 +718,15 @@ def calibrate(strips, trajectory, control=None, pairs="auto", params=None, progr
         if vn is False or (vn == "auto" and has_vctrl):
             pos[2] = 0.0
         sig = np.concatenate([pos, [att[1], att[0], att[2]]])  # order: shifts, pitch, roll, heading
-        # sigma 0: that strip error is not a nuisance (held at zero by a huge prior weight)
-        prior = np.tile(np.where(sig > 0, 1.0 / np.where(sig > 0, sig, 1.0) ** 2, 1e16), n_seg_total)
+        taus = [opts["position_tau_s"]] * 3 + [opts["attitude_tau_s"]] * 3
+        prior = np.zeros((6 * n_node, 6 * n_node))
+        for o, k, step in strip_nodes:
+            for c in range(6):
+                ix = 6 * (o + np.arange(k)) + c
+                if sig[c] > 0:
+                    prior[np.ix_(ix, ix)] = gauss_markov_precision(k, step, sig[c], taus[c])
+                else:   # sigma 0: that error is not a nuisance (held at zero)
+                    prior[ix, ix] = 1e16
 
     # --- iterations ----------------------------------------------------------------------------
     delta = np.zeros(M)
@@ -631,6 +738,7 @@ def calibrate(strips, trajectory, control=None, pairs="auto", params=None, progr
     first_groups = None
     first_stats = {}
     caches = {(p.name, j): _TileCache() for p in pair_list for j in range(len(p.tiles))}
+    ctrl_caches = [_TileCache() for _ in data]
     sol = None
     converged = False
     warnings: List[str] = []
@@ -668,15 +776,18 @@ def calibrate(strips, trajectory, control=None, pairs="auto", params=None, progr
         ctrl_info = None
         if has_vctrl:
             parts = [_control_task(si, d, corr[si], control.xyz[ctrl_ok], near_local[si], delta, scale,
-                                   opts, P, n, xfull) for si, d in enumerate(data)]
+                                   opts, P, n, xfull, ctrl_caches[si]) for si, d in enumerate(data)]
             parts = [q for q in parts if q is not None]
             if parts:
-                g, l, w, cid, cres, a2 = (np.concatenate([q[k] for q in parts]) for k in range(6))
+                import scipy.sparse as sp
+                g = sp.vstack([q[0] for q in parts], format="csr") if P > M else \
+                    np.concatenate([q[0] for q in parts])
+                l, w, cid, cres, a2 = (np.concatenate([q[k] for q in parts]) for k in range(1, 6))
                 if opts["robust"] and it > 0:
                     csc = max(robust_scale(cres), opts["sigma_control"], 0.01)
                     w = w * tukey_weights(cres - np.median(cres), csc)
                 ne_total = ne_total + NormalEquations.from_pairs(
-                    g, l, w, None if P > M else ctrl_ok[cid], "control", a2=a2)
+                    g, l, w, ctrl_ok[cid], "control", a2=a2, resid=cres if P > M else None)
                 ctrl_info = {"points": int(np.unique(cid).size), "observations": int(l.size)}
             else:
                 ctrl_info = {"points": 0, "observations": 0}
@@ -743,7 +854,7 @@ def calibrate(strips, trajectory, control=None, pairs="auto", params=None, progr
     tick(progress, 1.0, "done")
 
     cov_final = sol.covariance.copy()
-    if opts["nuisance"] and (prior is not None and prior[2] > 1e15) and opts["vertical_sigma_m"] > 0:
+    if opts["nuisance"] and (prior is not None and prior[2, 2] > 1e15) and opts["vertical_sigma_m"] > 0:
         # the per-strip vertical GNSS errors are not nuisances: their mean over the strips acts
         # like dZ (and, cos(beta) ~ 1, like dr) and cannot be separated from them; add it
         for name in ("dZ", "dr"):
@@ -788,12 +899,14 @@ def calibrate(strips, trajectory, control=None, pairs="auto", params=None, progr
                              else "held fixed: the normal matrix does not determine it in this configuration")
     estimability = {"rank": est.rank, "condition": est.condition, "visibility": est.visibility,
                     "clusters": sol.clusters, "sigma_inflation": sol.inflation.tolist(),
+                    "sigma_model": sol.sigma_model.tolist(), "sigma_cluster_robust": sol.sigma_robust.tolist(),
                     "nuisance": bool(opts["nuisance"])}
     if opts["nuisance"]:
-        nu = sol.nuisance.reshape(n_seg_total, 6)
+        nu = sol.nuisance.reshape(n_node, 6)
         estimability["strip_errors"] = {
-            names[i]: dict(zip(NUISANCE_NAMES, nu[o:o + k].mean(axis=0).tolist())) for i, (o, k) in enumerate(strip_segs)}
-        estimability["nuisance_segments"] = [k for _, k in strip_segs]
+            names[i]: dict(zip(NUISANCE_NAMES, nu[o:o + k].mean(axis=0).tolist()))
+            for i, (o, k, _) in enumerate(strip_nodes)}
+        estimability["nuisance_nodes"] = [k for _, k, _ in strip_nodes]
     warnings.extend(est.warnings)
     opts_out = dict(opts)
     opts_out["pairs"] = pairs if isinstance(pairs, str) or pairs is None else [list(map(int, q)) for q in pairs]

@@ -73,6 +73,35 @@ class Correspondences:
                    z, z, dict(stats or {}))
 
 
+def triangulate(xy: np.ndarray) -> Delaunay:
+    """scipy Delaunay TIN of (n, 2) points with its barycentric transforms precomputed.
+
+    Decision: scipy (1.10) fills ``Delaunay.transform`` lazily with a per-simplex LAPACK call
+    the first time ``find_simplex`` runs (about 12 us a triangle, more than the triangulation
+    itself); here the 2 x 2 inverses are computed vectorised with numpy in the same layout
+    (``transform[i, :2, :]`` = inverse of ``[v0 - v2, v1 - v2]``, ``transform[i, 2, :]`` = v2;
+    NaN for degenerate triangles, as scipy does). Raises QhullError / ValueError as Delaunay.
+    """
+    tin = Delaunay(np.asarray(xy, float)[:, :2])
+    if getattr(tin, "_transform", 0) is None and tin.ndim == 2:
+        pts, sx = tin.points, tin.simplices
+        r = pts[sx[:, 2]]
+        a = pts[sx[:, 0]] - r
+        b = pts[sx[:, 1]] - r
+        det = a[:, 0] * b[:, 1] - b[:, 0] * a[:, 1]
+        scale = np.maximum(np.abs(a).max(axis=1), np.abs(b).max(axis=1)) ** 2
+        with np.errstate(divide="ignore", invalid="ignore"):
+            inv_det = np.where(np.abs(det) > 1e3 * np.finfo(float).eps * scale, 1.0 / det, np.nan)
+        tr = np.empty((sx.shape[0], 3, 2))
+        tr[:, 0, 0] = b[:, 1] * inv_det
+        tr[:, 0, 1] = -b[:, 0] * inv_det
+        tr[:, 1, 0] = -a[:, 1] * inv_det
+        tr[:, 1, 1] = a[:, 0] * inv_det
+        tr[:, 2, :] = r
+        tin._transform = tr
+    return tin
+
+
 def _triangle_normals(v0, v1, v2):
     nrm = np.cross(v1 - v0, v2 - v0)
     length = np.linalg.norm(nrm, axis=-1, keepdims=True)
@@ -165,7 +194,7 @@ def point_to_patch(points: np.ndarray, surface: np.ndarray, *, max_distance: flo
         return Correspondences.empty(stats)
     if tin is None:
         try:
-            tin = Delaunay(surface[:, :2])
+            tin = triangulate(surface[:, :2])
         except (QhullError, ValueError):  # collinear or too few points
             stats["no_surface"] = int(points.shape[0])
             return Correspondences.empty(stats)

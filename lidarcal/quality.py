@@ -51,10 +51,10 @@ from pathlib import Path
 from typing import List, Optional, Sequence, Tuple
 
 import numpy as np
-from scipy.spatial import Delaunay, QhullError, cKDTree
+from scipy.spatial import QhullError, cKDTree
 from scipy.spatial.transform import Rotation
 
-from .correspondence import make_tiles, overlap_fraction, point_to_patch
+from .correspondence import make_tiles, overlap_fraction, point_to_patch, triangulate
 from .pairs import is_auto, parse_pairs, relation
 from .errors import DegenerateError, InputError
 from .progress import check, sub_progress, tick
@@ -155,7 +155,7 @@ class _TileSurface:
         self.tile = tile
         self.surface = b_xyz[tile.idx_b]
         try:
-            self.tin = Delaunay(self.surface[:, :2])
+            self.tin = triangulate(self.surface[:, :2])
         except (QhullError, ValueError):
             self.tin = None
         self.tree = cKDTree(self.surface) if self.tin is not None else None
@@ -342,7 +342,7 @@ def _tin_heights(xyz: np.ndarray, query: np.ndarray, max_edge: float):
     if xyz.shape[0] < 3:
         return z, nrm
     try:
-        tin = Delaunay(xyz[:, :2])
+        tin = triangulate(xyz[:, :2])
     except (QhullError, ValueError):
         return z, nrm
     s = tin.find_simplex(query[:, :2])

@@ -269,6 +269,13 @@ class Geometry:
     def __len__(self):
         return int(self.x.size)
 
+    @classmethod
+    def concatenate(cls, parts) -> "Geometry":
+        """One Geometry of consecutive parts (in order)."""
+        parts = list(parts)
+        return cls(*(np.concatenate([getattr(p, f) for p in parts])
+                     for f in ("x", "z", "k", "beta", "range", "firing")))
+
     def subset(self, index) -> "Geometry":
         return Geometry(self.x[index], self.z[index], self.k[index], self.beta[index],
                         self.range[index], self.firing[index])
@@ -305,7 +312,7 @@ def point_geometry(xyz, t, trajectory: Trajectory, dt: float = 0.5, check: bool 
     x = d[:, 0] * c + d[:, 1] * s
     z = d[:, 2]
     beta = np.arctan(x / np.where(z == 0, -1e-9, z))
-    rng = np.linalg.norm(d, axis=1)
+    rng = np.sqrt(np.einsum("ij,ij->i", d, d))
     return Geometry(x=x, z=z, k=k, beta=beta, range=rng, firing=firing)
 
 

@@ -86,3 +86,20 @@ def test_tiles_cover_the_overlap_once():
     assert sum(v.size for v in g.values()) == a.shape[0]
     assert overlap_fraction(a, b) == pytest.approx(0.5, abs=0.08)
     assert overlap_fraction(a, b + [1000, 0, 0]) == 0.0
+
+
+def test_triangulate_transform_equals_scipy_and_locates_points():
+    """The vectorised barycentric transforms equal scipy's own (computed lazily per simplex)."""
+    from scipy.spatial import Delaunay
+
+    from lidarcal.correspondence import triangulate
+
+    rng = np.random.default_rng(3)
+    xy = np.vstack([rng.uniform(0, 50, (3000, 2)), [[0, 0], [1, 1], [2, 2]]])  # with collinear points
+    fast = triangulate(xy)
+    ref = Delaunay(xy)
+    ok = np.all(np.isfinite(ref.transform), axis=(1, 2))
+    assert ok.mean() > 0.99
+    np.testing.assert_allclose(fast.transform[ok], ref.transform[ok], rtol=1e-9, atol=1e-9)
+    q = rng.uniform(-5, 55, (5000, 2))
+    np.testing.assert_array_equal(fast.find_simplex(q), ref.find_simplex(q))

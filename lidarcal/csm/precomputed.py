@@ -205,9 +205,16 @@ def write_with_sets(out_path, template, set_ids, sets: CovarianceSets, extra_dim
         las = laspy.read(str(tmp))
         las.vlrs = [v for v in las.vlrs if not (v.user_id == COVSET_USER_ID and v.record_id == COVSET_RECORD_ID)]
         if len(payload) > 65535:
-            las.evlrs = list(getattr(las, "evlrs", None) or []) + [
-                laspy.VLR(user_id=COVSET_USER_ID, record_id=COVSET_RECORD_ID,
-                          description="NGA covariance sets", record_data=payload)]
+            # too large for a VLR: an EVLR (LAS 1.4), else the sidecar JSON alone carries it
+            if (las.header.version.major, las.header.version.minor) >= (1, 4):
+                from laspy.vlrs.vlrlist import VLRList
+
+                evlrs = VLRList(list(getattr(las, "evlrs", None) or []))
+                evlrs.append(laspy.VLR(user_id=COVSET_USER_ID, record_id=COVSET_RECORD_ID,
+                                       description="NGA covariance sets", record_data=payload))
+                las.evlrs = evlrs
+            else:
+                sidecar = True
         else:
             las.vlrs.append(laspy.VLR(user_id=COVSET_USER_ID, record_id=COVSET_RECORD_ID,
                                       description="NGA covariance sets", record_data=payload))

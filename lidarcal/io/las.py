@@ -276,7 +276,10 @@ def write_las(path, template: Strip, xyz=None, dims: Optional[Dict[str, np.ndarr
         if xyz.shape[0] != n:
             raise InputError(f"xyz has {xyz.shape[0]} points for {n}")
         _fit_offsets(las, xyz)
-        las.x, las.y, las.z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+        scales = np.asarray(las.header.scales, float)
+        offsets = np.asarray(las.header.offsets, float)
+        for j, name in enumerate("XYZ"):   # raw integers directly (same rounding as laspy)
+            las[name] = np.round((xyz[:, j] - offsets[j]) / scales[j]).astype(np.int32)
     pfid = las.header.point_format.id
     for key, arr in dims.items():
         if key == "scan_angle":
@@ -293,7 +296,7 @@ def write_las(path, template: Strip, xyz=None, dims: Optional[Dict[str, np.ndarr
 
 def _write(las, path) -> Path:
     path = Path(path)
-    las.update_header()
+    # laspy's LasWriter recomputes the header's bounds and return counts while it writes
     with atomic_path(path) as tmp:
         try:
             las.write(str(tmp), do_compress=path.suffix.lower() == ".laz")
