@@ -1,7 +1,9 @@
 """Monte Carlo check of the calibration's accuracy and of the honesty of its sigmas.
 
 ``python benchmarks/montecarlo_calibration.py [--preset bcit] [--seeds 1-6] [--csv out.csv]
-[--option key=value ...]``
+[--option key=value ...] [--override key=value ...]`` (``--override``: simulation settings of
+:mod:`lidarcal.simulate.presets`, e.g. ``gnss_sigma_m=[0,0,0] ins_sigma_deg=[0,0,0]`` for a
+mission without GNSS/INS errors)
 
 For every seed the mission is simulated afresh (scene, flight wander, GNSS/INS errors, range
 noise: everything is a new realisation; the injected biases stay those of Habib Table 2),
@@ -56,8 +58,11 @@ def main(argv=None):
     ap.add_argument("--seeds", default="1-6")
     ap.add_argument("--csv", default=None)
     ap.add_argument("--option", action="append", default=[], help="calibration option key=value")
+    ap.add_argument("--override", action="append", default=[],
+                    help="simulation setting key=value, e.g. ins_sigma_deg=[0,0,0]")
     a = ap.parse_args(argv)
     opts = {k: ast.literal_eval(v) for k, v in (o.split("=", 1) for o in a.option)}
+    overrides = {k: ast.literal_eval(v) for k, v in (o.split("=", 1) for o in a.override)}
     rows = []
     work = Path(tempfile.mkdtemp(prefix="lidarcal_mc_"))
     f = {n: (1 / ARCSEC if n in ANGLE_PARAMS else 1.0) for n in PARAM_NAMES}
@@ -65,7 +70,7 @@ def main(argv=None):
     try:
         for seed in _seeds(a.seeds):
             t0 = time.perf_counter()
-            m = simulate(a.preset, work / f"s{seed}", seed=seed)
+            m = simulate(a.preset, work / f"s{seed}", seed=seed, overrides=overrides or None)
             t_sim = time.perf_counter() - t0
             strips = read_strips(m.strip_paths)
             t0 = time.perf_counter()

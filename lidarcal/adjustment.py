@@ -93,18 +93,23 @@ class NormalEquations:
     groups: Dict[str, GroupStats] = field(default_factory=dict)
     R: np.ndarray = field(default_factory=lambda: np.zeros(M))
     scores: Dict[tuple, np.ndarray] = field(default_factory=dict)
+    Nx: Optional[np.ndarray] = None   # (P, 8) sum w g a^T with a the pairs' full bias columns
 
     @classmethod
     def from_pairs(cls, g, l: np.ndarray, w: np.ndarray, cluster: Optional[np.ndarray],
                    group: str, a2: Optional[np.ndarray] = None,
-                   resid: Optional[np.ndarray] = None) -> "NormalEquations":
+                   resid: Optional[np.ndarray] = None,
+                   a_full: Optional[np.ndarray] = None) -> "NormalEquations":
         """Sums of scalar pairs ``l = g.x`` with weights ``w`` (Habib Eq. 25 after the rank-1
         reduction). ``g`` is (n, P) with the 8 bias columns first, dense or a scipy.sparse
         matrix (nuisance columns touch few parameters per pair); ``cluster`` (n,) int labels
         or None; ``a2`` (n, 8): squared 3D column norms of each pair's A (the parameter's full
         effect), whose weighted sum ``R`` is the reference of the visibility test; ``resid``
         (n,): residuals ``l - g.x`` at the current estimate, whose per-cluster scores
-        ``sum w r g`` (all P columns) feed the cluster-robust covariance with nuisances.
+        ``sum w r g`` (all P columns) feed the cluster-robust covariance with nuisances;
+        ``a_full`` (n, 8): the pairs' bias columns before any was moved to the observation side
+        (the range bias, see :mod:`lidarcal.calibration`), whose cross sums ``Nx = sum w g a^T``
+        give the sensitivity of the estimate to parameters held fixed ("consider" covariance).
         """
         import scipy.sparse as sp
 
@@ -136,6 +141,9 @@ class NormalEquations:
             gwm = gw[:, :M]
         ne.lpl = float(np.sum(w * l * l))
         ne.q = int(np.count_nonzero(w > 0))
+        if a_full is not None:
+            aw = np.asarray(a_full, float).reshape(l.size, M) * w[:, None]
+            ne.Nx = np.asarray(g.T @ aw).reshape(P, M)
         if cluster is not None:
             labels, inv = np.unique(np.asarray(cluster), return_inverse=True)
             nc = labels.size
@@ -177,10 +185,19 @@ class NormalEquations:
         scores = dict(self.scores)
         for key, sc in other.scores.items():
             scores[key] = scores[key] + sc if key in scores else sc
+        if self.Nx is None and other.Nx is None:
+            Nx = None
+        else:
+            Nx = self.cross() + other.cross()
         return NormalEquations(self.N + other.N, self.b + other.b, self.lpl + other.lpl,
-                               self.q + other.q, clusters, groups, self.R + other.R, scores)
+                               self.q + other.q, clusters, groups, self.R + other.R, scores, Nx)
 
     __radd__ = __add__
+
+    def cross(self) -> np.ndarray:
+        """``Nx`` (P, 8): cross sums of all unknowns with the full bias columns (``N[:, :8]``
+        when no column was moved to the observation side)."""
+        return self.N[:, :M] if self.Nx is None else self.Nx
 
     @property
     def size(self) -> int:
@@ -209,10 +226,46 @@ class Solution:
     nuisance: np.ndarray = field(default_factory=lambda: np.zeros(0))
     sigma_model: np.ndarray = field(default_factory=lambda: np.zeros(M))   # from the (augmented) model
     sigma_robust: np.ndarray = field(default_factory=lambda: np.zeros(M))  # cluster-robust (0: none)
+    sigma_consider: np.ndarray = field(default_factory=lambda: np.zeros(M))  # from fixed parameters
+
+
+def _consider(ne, Ninv, unknowns, idx, cov, consider, carried):
+    """Add the "consider" covariance of parameters held fixed (or carried on the observation
+    side) to ``cov`` (8, 8) in place; returns the added sigmas (8,).
+
+    A parameter f held at a value that is wrong by e_f moves the estimate by
+    ``(N^-1 sum w g a_f) e_f`` (``a_f`` its full column, ``ne.cross()``), so with an a-priori
+    sigma s_f the estimate's covariance grows by ``s_f^2 v v^T`` (consider parameters, as in
+    orbit determination). ``carried``: estimated parameters whose column was moved to the
+    observation side in part of the pairs (at their estimate); their own sigma is used.
+    """
+    m = idx.size
+    extra = np.zeros((m, m))
+    X = ne.cross()
+    for j in range(M):
+        if j in idx:
+            if carried is None or not carried[j]:
+                continue
+            col = X[unknowns, j] - ne.N[unknowns, j]
+            sj = float(np.sqrt(cov[j, j]))
+        else:
+            if consider is None or not consider[j] > 0:
+                continue
+            col = X[unknowns, j]
+            sj = float(consider[j])
+        v = (Ninv @ col)[:m]
+        if j in idx:
+            v[list(idx).index(j)] = 0.0
+        extra += sj ** 2 * np.outer(v, v)
+    cov[np.ix_(idx, idx)] += extra
+    out = np.zeros(M)
+    out[idx] = np.sqrt(np.clip(np.diag(extra), 0, None))
+    return out
 
 
 def solve(ne: NormalEquations, solved: Sequence[bool], fixed_values=None,
-          robust_covariance: bool = True, prior: Optional[np.ndarray] = None) -> Solution:
+          robust_covariance: bool = True, prior: Optional[np.ndarray] = None,
+          consider: Optional[np.ndarray] = None, carried: Optional[np.ndarray] = None) -> Solution:
     """Habib Eq. 25, 26, 28 on the ``solved`` bias parameters; the others are held at ``fixed_values``.
 
     ``prior`` (P - 8,) weights (1 / sigma^2, same units as the pair weights) or a (P - 8, P - 8)
@@ -224,6 +277,10 @@ def solve(ne: NormalEquations, solved: Sequence[bool], fixed_values=None,
     scores of cluster j (``ne.scores``): valid when the nuisance model leaves correlated errors
     behind. Without nuisances the cluster-robust one of the module docstring;
     ``covariance_formal`` is always ``sigma0^2 N^-1`` of the biases alone.
+
+    ``consider`` (8,): a-priori sigmas of parameters held fixed (0: none) and ``carried`` (8,)
+    bool: solved parameters moved to the observation side in part of the pairs; their effect
+    is added to the reported covariance (:func:`_consider`, ``Solution.sigma_consider``).
 
     Raises :class:`DegenerateError` when the reduced normal matrix is singular or q <= m.
     """
@@ -299,11 +356,13 @@ def solve(ne: NormalEquations, solved: Sequence[bool], fixed_values=None,
         ms = np.sqrt(np.diag(model))
         cov = np.zeros((M, M))
         cov[np.ix_(idx, idx)] = model / np.outer(ms, ms) * np.outer(sig, sig)
+        s_con = _consider(ne, Nf_inv, full, idx, cov, consider, carried)
         cov_f = np.zeros((M, M))
         cov_f[np.ix_(idx, idx)] = sigma0 ** 2 * Nb_inv
         infl = np.ones(M)
         infl[idx] = np.sqrt(np.diag(cov)[idx] / np.maximum(np.diag(cov_f)[idx], 1e-300))
-        return Solution(delta, cov, cov_f, sigma0, ne.q, m, solved, J, infl, x_all[M:], s_model, s_rob)
+        return Solution(delta, cov, cov_f, sigma0, ne.q, m, solved, J, infl, x_all[M:], s_model, s_rob,
+                        s_con)
     xr = Nb_inv @ bb
     delta = fixed.copy()
     delta[idx] = xr
@@ -332,8 +391,9 @@ def solve(ne: NormalEquations, solved: Sequence[bool], fixed_values=None,
         s_rob[idx] = np.sqrt(s_diag)
     else:
         s_rob = np.zeros(M)
+    s_con = _consider(ne, Nb_inv, idx, idx, cov, consider, carried)
     return Solution(delta, cov, cov_f, sigma0, ne.q, m, solved, J, infl, np.zeros(0),
-                    np.sqrt(np.clip(np.diag(cov_f), 0, None)), s_rob)
+                    np.sqrt(np.clip(np.diag(cov_f), 0, None)), s_rob, s_con)
 
 
 def correlation(cov: np.ndarray) -> np.ndarray:

@@ -65,8 +65,8 @@ DEFAULTS = {
     "max_points_per_pair": 25_000,
     "min_overlap": 0.05,         # share of the smaller footprint for an automatic pair
     "min_pairs": 200,            # fewest accepted point-patch pairs for a strip pair to count
-    "iterations": 8,
-    "tol": 0.1,                # stop when every change is below tol * sigma
+    "iterations": 10,
+    "tol": 0.25,                 # stop when every change is below tol * sigma (honest sigmas)
     "robust": True,
     "cluster_seconds": 5.0,      # s, time blocks of the cluster-robust covariance
     "sigma_control": 0.03,       # m, a-priori precision of control heights
@@ -87,6 +87,7 @@ DEFAULTS = {
     "vertical_nuisance": True,   # per-strip vertical shift nuisance ('auto': only without control)
     "dr_from_strips": False,     # Habib 2.2 remark 2: strips barely see dr; take it from control
     "vertical_sigma_m": 0.03,    # without it: GNSS vertical error per strip, added to dr/dZ
+    "consider_sigma": {"dZ": 0.02, "dr": 0.10},  # a-priori sigmas of parameters held fixed
 }
 
 
@@ -344,6 +345,12 @@ def _options(options: dict) -> dict:
     opts["attitude_sigma_deg"] = [float(v) for v in opts["attitude_sigma_deg"]]
     opts["exclude_classes"] = [int(v) for v in (opts["exclude_classes"] or ())]
     opts["position_sigma_m"] = [float(v) for v in opts["position_sigma_m"]]
+    cs = opts["consider_sigma"] or {}
+    if not isinstance(cs, dict) or any(k not in PARAM_NAMES for k in cs) or any(
+            not float(v) >= 0 for v in cs.values()):
+        raise InputError("consider_sigma must map parameter names (dX ... dS) to a-priori sigmas >= 0 "
+                         "(m, rad, unitless), e.g. {'dZ': 0.02, 'dr': 0.1}")
+    opts["consider_sigma"] = {k: float(v) for k, v in cs.items()}
     if len(opts["attitude_sigma_deg"]) != 3 or len(opts["position_sigma_m"]) != 3 or min(
             opts["attitude_sigma_deg"]) <= 0 or min(opts["position_sigma_m"]) < 0:
         raise InputError("attitude_sigma_deg needs three positive values and position_sigma_m three "
@@ -467,6 +474,7 @@ def _pair_tile_task(sa: _StripData, sb: _StripData, ca, cb, tile, cache: _TileCa
     gB = np.einsum("nij,ni->nj", AB, cor.normal)
     g = gA - gB                                                     # Habib Eq. 11, along n
     l = np.einsum("ni,ni->n", sa.xyz[ia] - cor.anchor, cor.normal)  # biased discrepancy along n
+    a_full = g.copy()
     if not opts["dr_from_strips"]:
         # The range bias is estimated from the control only, but its effect on the strip
         # discrepancies (sin/cos of beta differ between the strips) is real: it is moved to the
@@ -486,7 +494,7 @@ def _pair_tile_task(sa: _StripData, sb: _StripData, ca, cb, tile, cache: _TileCa
     if not opts["dr_from_strips"]:
         a2[:, 6] = 0.0
     ne = NormalEquations.from_pairs(g, l, w, cluster, group, a2=a2,
-                                    resid=resid if P > M else None)
+                                    resid=resid if P > M else None, a_full=a_full)
     return ne, resid, cor.stats, ga.beta[ia]
 
 
@@ -640,6 +648,7 @@ def calibrate(strips, trajectory, control=None, pairs="auto", params=None, progr
             "overlapping flight lines: check that the strips belong to the same block")
 
     # --- the points used, and their geometry (conventions Section 1) ---------------------------
+    t_pairs = time.perf_counter() - t_start
     tick(progress, 0.02, "geometry")
     used = [[] for _ in range(n)]
     for p in pair_list:
@@ -666,6 +675,7 @@ def calibrate(strips, trajectory, control=None, pairs="auto", params=None, progr
         data.append(_StripData(names[i], s.xyz[u], s.gps_time[u], geom, headings[i], u))
     near_local = [None if ctrl_near[i] is None else data[i].local(ctrl_near[i]) for i in range(n)]
 
+    t_geom = time.perf_counter() - t_start - t_pairs
     # --- structural rules (Habib Section 2.2) ------------------------------------------------
     rules: Dict[str, str] = {}
     cands = np.ones(M, bool)
@@ -728,6 +738,13 @@ def calibrate(strips, trajectory, control=None, pairs="auto", params=None, progr
                 else:   # sigma 0: that error is not a nuisance (held at zero)
                     prior[ix, ix] = 1e16
 
+    # --- consider parameters: what a parameter held fixed may be off by ----------------------
+    # Decision: a fixed parameter is not known exactly (the in-situ lever arm dZ to ~2 cm; a
+    # range bias without control, Habib found 0.118 m); its possible error moves the estimates
+    # through the correlations (e.g. dr into dS, Habib Table 2 experiment I), which is added to
+    # their covariance ("consider" parameters, adjustment._consider).
+    consider = np.array([opts["consider_sigma"].get(nm, 0.0) for nm in PARAM_NAMES])
+
     # --- iterations ----------------------------------------------------------------------------
     delta = np.zeros(M)
     xfull = np.zeros(P)          # biases and nuisances of the last solution
@@ -745,7 +762,9 @@ def calibrate(strips, trajectory, control=None, pairs="auto", params=None, progr
     rel = np.array([np.inf])
     n_iter = int(opts["iterations"])
     it = 0
+    t_iter = []
     for it in range(n_iter):
+        t_it0 = time.perf_counter()
         check(cancel)
         corr = [correction(d.geom, delta) for d in data]  # A delta per used point (Habib Eq. 13)
         tasks = [(p, j, t) for p in pair_list for j, t in enumerate(p.tiles)]
@@ -833,7 +852,8 @@ def calibrate(strips, trajectory, control=None, pairs="auto", params=None, progr
                 raise DegenerateError("no bias parameter is determinable from these strips: " + "; ".join(
                     f"{k}: {v}" for k, v in est.reasons.items()) + ". Add strips with other directions, "
                     "heights or sloped terrain, or vertical control")
-        sol = solve(ne_total, solved, prior=prior)
+        sol = solve(ne_total, solved, prior=prior, consider=consider,
+                    carried=np.array([j == 6 and not opts["dr_from_strips"] for j in range(M)]))
         step = sol.delta - delta
         delta = sol.delta
         xfull = np.concatenate([delta, sol.nuisance])
@@ -841,6 +861,7 @@ def calibrate(strips, trajectory, control=None, pairs="auto", params=None, progr
         if r.size:
             scale = max(robust_scale(r), 0.005)
         history.append(delta.tolist())
+        t_iter.append(round(time.perf_counter() - t_it0, 2))
         sig = np.sqrt(np.diag(sol.covariance))
         rel = np.abs(step[solved]) / np.maximum(sig[solved], 1e-12)
         log.info("iteration %d: delta=%s max change %.3g sigma, q=%d, scale %.4f m", it + 1,
@@ -900,6 +921,7 @@ def calibrate(strips, trajectory, control=None, pairs="auto", params=None, progr
     estimability = {"rank": est.rank, "condition": est.condition, "visibility": est.visibility,
                     "clusters": sol.clusters, "sigma_inflation": sol.inflation.tolist(),
                     "sigma_model": sol.sigma_model.tolist(), "sigma_cluster_robust": sol.sigma_robust.tolist(),
+                    "sigma_consider": sol.sigma_consider.tolist(),
                     "nuisance": bool(opts["nuisance"])}
     if opts["nuisance"]:
         nu = sol.nuisance.reshape(n_node, 6)
@@ -919,4 +941,6 @@ def calibrate(strips, trajectory, control=None, pairs="auto", params=None, progr
         inputs={"strips": names, "points": [int(s.n) for s in strips],
                 "points_used": [int(d.used.size) for d in data],
                 "control_points": 0 if control is None else int(len(control))},
-        history=history, timings={"calibrate_s": time.perf_counter() - t_start})
+        history=history, timings={"calibrate_s": time.perf_counter() - t_start,
+                                            "pairs_and_tiles_s": t_pairs, "geometry_s": t_geom,
+                                            "iterations_s": t_iter})

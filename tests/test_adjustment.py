@@ -171,3 +171,41 @@ def test_group_rms_and_robust_helpers():
     assert w[0] == 1 and 0 < w[1] < 1 and w[2] == 0
     c = correlation(np.array([[4.0, 2.0], [2.0, 4.0]]))
     np.testing.assert_allclose(c, [[1, 0.5], [0.5, 1]])
+
+
+def test_consider_covariance_covers_a_wrongly_fixed_parameter():
+    """A parameter held at 0 while its true value is drawn from N(0, s^2): the estimates of
+    the others scatter as the consider covariance says (closed form and Monte Carlo), also
+    with sparse nuisance columns and Gauss-Markov-like priors."""
+    import scipy.sparse as sp
+
+    rng = np.random.default_rng(11)
+    n = 3000
+    g8 = rng.normal(size=(n, 8))
+    g8[:, 7] = 0.6 * g8[:, 0] + 0.8 * g8[:, 7]       # dS correlated with dX
+    solved = np.ones(8, bool)
+    solved[7] = False                                  # dS held fixed
+    s_f = 0.5
+    consider = np.zeros(8)
+    consider[7] = s_f
+    nui = sp.random(n, 6, density=0.3, random_state=1, format="csr")
+    prior = np.full(6, 4.0)
+    est, sig = [], None
+    for _ in range(300):
+        x_true = np.concatenate([np.zeros(7), [rng.normal(0, s_f)]])
+        l = g8 @ x_true + rng.normal(0, 0.01, n)
+        g = g8.copy()
+        g[:, 7] = 0.0                                  # the fixed column is not in the solve
+        G = sp.hstack([sp.csr_matrix(g), nui], format="csr")
+        ne = NormalEquations.from_pairs(G, l, np.full(n, 1e4), None, "a", a_full=g8)
+        sol = solve(ne, solved, prior=prior, consider=consider)
+        est.append(sol.delta[0])
+        sig = sol.sigma_consider[0]
+    # closed form of the consider term for dX
+    Nf = ne.N[:14, :14][np.ix_(list(range(7)) + list(range(8, 14)), list(range(7)) + list(range(8, 14)))]
+    Nf[7:, 7:] += np.diag(prior)
+    v = np.linalg.solve(Nf, ne.cross()[list(range(7)) + list(range(8, 14)), 7])
+    assert sig == pytest.approx(abs(v[0]) * s_f, rel=1e-9)
+    assert 0.85 * sig < np.std(est) < 1.15 * sig
+    # without a consider sigma the reported dX sigma is far too small
+    assert sol.sigma_model[0] < 0.2 * np.std(est)

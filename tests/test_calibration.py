@@ -384,41 +384,68 @@ def bcit_calibration(bcit_mission):
     return calibrate(strips, traj, control=ctrl), strips, traj
 
 
+def _bias_table(res, truth):
+    lines = []
+    for j, name in enumerate(PARAM_NAMES):
+        f = 1 / ARCSEC if name in ("dw", "dphi", "dk") else 1.0
+        err = res.delta[j] - truth[j]
+        lines.append(f"{name}: {res.status[name]} est {res.delta[j] * f:.6g} true {truth[j] * f:.6g} "
+                     f"err {err * f:.3g} sigma {res.sigmas[j] * f:.3g}")
+    return "\n".join(lines)
+
+
 @pytest.mark.bcit
-def test_bcit_roll_lever_arm_X_and_range_bias(bcit_mission, bcit_calibration):
-    """The part of the must-show met on the simulated bcit mission: roll within 3", lateral
-    lever arm within 5 cm, range bias within 2 cm, each within 3 reported sigmas; control
-    residuals drop."""
+def test_bcit_biases_within_tolerance(bcit_mission, bcit_calibration):
+    """Must-show on the simulated bcit mission: every bias but pitch inside its tolerance
+    (roll 3", heading 20", lever arm 5 cm, range 2 cm, scale 3e-5); control residuals drop."""
     res, _, _ = bcit_calibration
     truth = bcit_mission.delta
-    for name in ("dphi", "dX", "dr"):
+    print(_bias_table(res, truth))
+    for name, tol in TOL.items():
+        if name == "dw":
+            continue
         j = PARAM_NAMES.index(name)
-        err = abs(res.delta[j] - truth[j])
-        assert res.status[name] == "estimated"
-        assert err <= TOL[name] and err <= 3 * res.sigmas[j], (name, err, res.sigmas[j])
+        assert res.status[name] == "estimated", (name, res.reasons.get(name))
+        assert abs(res.delta[j] - truth[j]) <= tol, (name, res.delta[j] - truth[j], tol)
     assert res.control["rms_after"] < 0.5 * res.control["rms_before"]
     assert all(p["rms_after"] < p["rms_before"] for p in res.pairs)
 
 
+# reported sigmas must cover the truth (3 sigma) and still be informative (below these)
+SIGMA_MAX = {"dX": 0.02, "dY": 0.05, "dw": 20 * ARCSEC, "dphi": 5 * ARCSEC, "dk": 15 * ARCSEC,
+             "dr": 0.02, "dS": 3e-5}
+
+
 @pytest.mark.bcit
-@pytest.mark.xfail(strict=False, reason="known gap (issue 3 open): on the simulated bcit mission "
-                   "pitch misses its 10\" tolerance (about 18\" off, 2.3 sigma) and the dS sigma is far "
-                   "too small; the other biases meet the tolerances; see docs/calibration.md")
-def test_bcit_biases_recovered_with_honest_sigmas(bcit_mission, bcit_calibration):
+def test_bcit_sigmas_honest(bcit_mission, bcit_calibration):
+    """The injected value lies within 3 reported sigmas for every solved bias, although the
+    trajectory errors are correlated in time (the formal sigmas are 10-30x smaller and would
+    fail), and the sigmas stay informative."""
     res, _, _ = bcit_calibration
     truth = bcit_mission.delta
-    lines = []
-    for j, name in enumerate(PARAM_NAMES):
-        err = res.delta[j] - truth[j]
-        lines.append(f"{name}: {res.status[name]} est {res.delta[j]:.6g} true {truth[j]:.6g} "
-                     f"err {err:.3g} sigma {res.sigmas[j]:.3g}")
-    print("\n".join(lines))
-    for name, tol in TOL.items():
+    print(_bias_table(res, truth))
+    formal = np.sqrt(np.diag(res.covariance_formal))
+    naive_fail = []
+    for name, smax in SIGMA_MAX.items():
         j = PARAM_NAMES.index(name)
-        assert res.status[name] == "estimated", (name, res.reasons.get(name))
         err = abs(res.delta[j] - truth[j])
         assert err <= 3 * res.sigmas[j], (name, err, res.sigmas[j])
-        assert err <= tol, (name, err, tol)
+        assert res.sigmas[j] <= smax, (name, res.sigmas[j], smax)
+        if err > 3 * formal[j]:
+            naive_fail.append(name)
+    assert len(naive_fail) >= 3, naive_fail     # the formal sigmas are not honest
+
+
+@pytest.mark.bcit
+@pytest.mark.xfail(strict=False, reason="physically limited: on bcit pitch is told from the along-track "
+                   "lever arm only by the two flying heights (correlation -0.93), and the simulated "
+                   "GNSS/INS errors (2 cm, 5.4\" Gauss-Markov) leave an honest pitch sigma of 9-17\"; over "
+                   "seeds 1-5 the error is 15, 21, 10, 5, 12\" (all within 1.7 sigma): see "
+                   "benchmarks/montecarlo_calibration.py and docs/calibration.md")
+def test_bcit_pitch_within_10_arcsec(bcit_mission, bcit_calibration):
+    res, _, _ = bcit_calibration
+    j = PARAM_NAMES.index("dw")
+    assert abs(res.delta[j] - bcit_mission.delta[j]) <= TOL["dw"], _bias_table(res, bcit_mission.delta)
 
 
 @pytest.mark.bcit

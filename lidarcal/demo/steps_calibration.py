@@ -57,8 +57,8 @@ def run(ctx, report) -> None:
     report.paragraph(f"Calibrated {len(strips)} strips with {len(control)} control points in "
                      f"{t_cal:.1f} s ({sum(res.inputs.get('points_used', []))} of "
                      f"{sum(s.n for s in strips)} points used); applied Habib Eq. 13 to every point in "
-                     f"{t_apply:.1f} s. Sigmas include the per-strip trajectory errors as nuisance "
-                     "parameters (docs/calibration.md).")
+                     f"{t_apply:.1f} s. Sigmas include the GNSS/INS trajectory errors as Gauss-Markov "
+                     "nuisance parameters, with a cluster-robust check (docs/calibration.md).")
     injected = m.delta
     tab = []
     for j, name in enumerate(PARAM_NAMES):
