@@ -87,7 +87,7 @@ DEFAULTS = {
     "vertical_nuisance": True,   # per-strip vertical shift nuisance ('auto': only without control)
     "dr_from_strips": False,     # Habib 2.2 remark 2: strips barely see dr; take it from control
     "vertical_sigma_m": 0.03,    # without it: GNSS vertical error per strip, added to dr/dZ
-    "consider_sigma": {"dZ": 0.02, "dr": 0.10},  # a-priori sigmas of parameters held fixed
+    "consider_sigma": {"dZ": 0.01, "dr": 0.10},  # a-priori sigmas of parameters held fixed
 }
 
 
@@ -739,7 +739,7 @@ def calibrate(strips, trajectory, control=None, pairs="auto", params=None, progr
                     prior[ix, ix] = 1e16
 
     # --- consider parameters: what a parameter held fixed may be off by ----------------------
-    # Decision: a fixed parameter is not known exactly (the in-situ lever arm dZ to ~2 cm; a
+    # Decision: a fixed parameter is not known exactly (the in-situ lever arm dZ to ~1 cm; a
     # range bias without control, Habib found 0.118 m); its possible error moves the estimates
     # through the correlations (e.g. dr into dS, Habib Table 2 experiment I), which is added to
     # their covariance ("consider" parameters, adjustment._consider).

@@ -1035,6 +1035,21 @@ def calibration_report(res, report=None):
     rep.table(rows, ["parameter", "status", "value", "sigma", "unit", "reason"])
     rep.paragraph(f"sigma0 = {res.sigma0:.4f}, q = {res.q}, m = {res.m}, iterations = {res.iterations}"
                   f" ({'converged' if res.converged else 'NOT converged'}); software {res.version}.")
+    est = res.estimability or {}
+    if est.get("sigma_model") is not None and res.solved:
+        # where each reported sigma comes from (docs/calibration.md, Honest sigmas)
+        f_sig = np.sqrt(np.clip(np.diag(res.covariance_formal), 0, None))
+        src = []
+        for j, name in enumerate(PARAM_NAMES):
+            if res.status[name] != "estimated":
+                continue
+            k = 1 / ARCSEC if name in ANGLE_PARAMS else 1.0
+            vals = [f_sig[j], est["sigma_model"][j], (est.get("sigma_cluster_robust") or [0] * 8)[j],
+                    (est.get("sigma_consider") or [0] * 8)[j], res.sigmas[j]]
+            src.append([name] + [f"{v * k:.3g}" if v else "-" for v in vals])
+        rep.table(src, ["parameter", "formal (Eq. 26)", "with GNSS/INS nuisances", "cluster-robust",
+                        "from fixed parameters", "reported"],
+                  caption="Sources of the reported sigmas (angles in arc-seconds)")
     names = res.solved
     if names:
         C = res.correlation
