@@ -148,6 +148,29 @@ def test_calibrate_parameter_choice_defaults_to_the_engine(plugin):
     assert alg.solve_list({"PARAMS": [0, 3]}, ctx) == ["dX", "dw"]
 
 
+def test_calibrate_gnss_ins_error_model_matches_the_engine_defaults(plugin):
+    """The advanced GNSS/INS parameters default to the engine's trajectory error model and
+    reach it in engine units (degrees for the attitude)."""
+    import pytest
+    from qgis.core import QgsApplication, QgsProcessingContext, QgsProcessingParameterDefinition
+
+    from lidarcal.calibration import DEFAULTS
+    from qgis_plugin.algorithms.calibrate import GNSS_INS, gnss_ins_options
+
+    alg = QgsApplication.processingRegistry().createAlgorithmById("lidarcal:calibrate")
+    ctx = QgsProcessingContext()
+    defaults = {k: alg.parameterDefinition(k).defaultValue() for k, *_ in GNSS_INS}
+    for k, *_ in GNSS_INS:
+        assert alg.parameterDefinition(k).flags() & QgsProcessingParameterDefinition.FlagAdvanced
+    opts = gnss_ins_options(alg, defaults, ctx)
+    assert opts["position_sigma_m"] == pytest.approx(DEFAULTS["position_sigma_m"])
+    assert opts["attitude_sigma_deg"] == pytest.approx(DEFAULTS["attitude_sigma_deg"])
+    assert opts["position_tau_s"] == DEFAULTS["position_tau_s"]
+    assert opts["attitude_tau_s"] == DEFAULTS["attitude_tau_s"]
+    opts = gnss_ins_options(alg, dict(defaults, INS_SIGMA_RP=5.4, GNSS_SIGMA_V=0.05), ctx)
+    assert opts["attitude_sigma_deg"][0] == pytest.approx(0.0015) and opts["position_sigma_m"][2] == 0.05
+
+
 def test_menu_action_opens_the_workflow_dialog(plugin):
     plug, _iface = plugin
     plug.action.trigger()

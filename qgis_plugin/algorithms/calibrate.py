@@ -2,7 +2,8 @@
 import os
 
 from qgis.core import (QgsProcessingException, QgsProcessingOutputMultipleLayers, QgsProcessingOutputNumber,
-                       QgsProcessingOutputString, QgsProcessingParameterBoolean, QgsProcessingParameterEnum,
+                       QgsProcessingOutputString, QgsProcessingParameterBoolean, QgsProcessingParameterDefinition,
+                       QgsProcessingParameterEnum,
                        QgsProcessingParameterFileDestination, QgsProcessingParameterFolderDestination,
                        QgsProcessingParameterNumber, QgsProcessingParameterString)
 
@@ -11,6 +12,25 @@ from .. import engine as bridge
 from .base import CALIB_FILTER, CONTROL_FILTER, LidarcalAlgorithm, TRAJ_FILTER, tr
 
 NAMES = calibration_view.NAMES
+
+# (parameter, label, default, minimum) of the trajectory error model (engine options in
+# lidarcal.calibration.DEFAULTS: position_sigma_m, position_tau_s, attitude_sigma_deg, attitude_tau_s)
+GNSS_INS = (("GNSS_SIGMA_H", "GNSS horizontal error, 1 sigma (m)", 0.02, 0.0),
+            ("GNSS_SIGMA_V", "GNSS vertical error, 1 sigma (m)", 0.03, 0.0),
+            ("GNSS_TAU", "GNSS error correlation time (s)", 30.0, 0.1),
+            ("INS_SIGMA_RP", "INS roll/pitch error, 1 sigma (arc-seconds)", 9.0, 0.01),
+            ("INS_SIGMA_H", "INS heading error, 1 sigma (arc-seconds)", 18.0, 0.01),
+            ("INS_TAU", "INS error correlation time (s)", 60.0, 0.1))
+
+
+def gnss_ins_options(alg, parameters, context):
+    """Engine options of the GNSS/INS error model from the algorithm's advanced parameters."""
+    v = {k: alg.parameterAsDouble(parameters, k, context) for k, _l, _d, _m in GNSS_INS}
+    return {"position_sigma_m": (v["GNSS_SIGMA_H"], v["GNSS_SIGMA_H"], v["GNSS_SIGMA_V"]),
+            "position_tau_s": v["GNSS_TAU"],
+            "attitude_sigma_deg": (v["INS_SIGMA_RP"] / 3600.0, v["INS_SIGMA_RP"] / 3600.0,
+                                   v["INS_SIGMA_H"] / 3600.0),
+            "attitude_tau_s": v["INS_TAU"]}
 
 
 def read_inputs(alg, parameters, context, with_control=True, split=True):
@@ -81,10 +101,17 @@ class CalibrateStrips(LidarcalAlgorithm):
         self.addParameter(QgsProcessingParameterNumber("MAX_DISTANCE", tr("Point-patch distance threshold (m)"),
                                                        QgsProcessingParameterNumber.Double, 1.5, minValue=0.01))
         self.addParameter(QgsProcessingParameterNumber("ITERATIONS", tr("Maximum iterations"),
-                                                       QgsProcessingParameterNumber.Integer, 8, minValue=1,
+                                                       QgsProcessingParameterNumber.Integer, 10, minValue=1,
                                                        maxValue=50))
         self.addParameter(QgsProcessingParameterNumber("MAX_POINTS", tr("Points per strip pair (0 = engine default)"),
                                                        QgsProcessingParameterNumber.Integer, 0, minValue=0))
+        # the GNSS/INS error model behind the honest sigmas (advanced: defaults of a POS AV 610 class
+        # post-processed trajectory; take them from the trajectory's processing report)
+        for key, label, default, lo in GNSS_INS:
+            p = QgsProcessingParameterNumber(key, tr(label), QgsProcessingParameterNumber.Double, default,
+                                             minValue=lo)
+            p.setFlags(p.flags() | QgsProcessingParameterDefinition.FlagAdvanced)
+            self.addParameter(p)
         self.addParameter(QgsProcessingParameterFileDestination("OUTPUT", tr("Calibration result"), CALIB_FILTER))
         self.addParameter(QgsProcessingParameterFileDestination("REPORT", tr("Calibration report"),
                                                                 "HTML files (*.html)", optional=True))
@@ -116,6 +143,7 @@ class CalibrateStrips(LidarcalAlgorithm):
                    "iterations": self.parameterAsInt(parameters, "ITERATIONS", context)}
         if self.parameterAsInt(parameters, "MAX_POINTS", context) > 0:
             options["max_points_per_pair"] = self.parameterAsInt(parameters, "MAX_POINTS", context)
+        options.update(gnss_ins_options(self, parameters, context))
         result = cal.calibrate(strips, traj, control=control, pairs=pairs, params=params,
                                progress=bridge.progress_for(feedback, 0.0, 0.95), cancel=bridge.cancel_for(feedback),
                                **options)
