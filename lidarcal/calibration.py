@@ -17,10 +17,13 @@ Decisions where the paper is silent are listed in docs/calibration.md; the impor
 observations use the *biased* coordinates while correspondences are searched on the
 *corrected* ones (so the estimate is always the total bias); from the second iteration on,
 pairs get Tukey biweights on their normal distance (robust scale from the previous
-iteration) so vegetation and changed ground fall out; per-strip trajectory errors are
-nuisance parameters with priors (``nuisance=True``), one set per ``nuisance_seconds`` of each
-strip, so the bias sigmas include them (otherwise the covariance is cluster-robust over blocks
-of ``cluster_seconds``); the range bias is estimated from the control only
+iteration) so vegetation and changed ground fall out; the GNSS/INS trajectory errors are
+nuisance parameters (``nuisance=True``): per strip six error series sampled every
+``nuisance_seconds`` and interpolated linearly, with the exact precision of a first-order
+Gauss-Markov process as prior (:func:`gauss_markov_precision`), so the bias sigmas include
+them; each reported sigma is the larger of the augmented model's and a cluster-robust one over
+blocks of ``cluster_seconds``, plus the "consider" effect of parameters held fixed
+(``consider_sigma``); the range bias is estimated from the control only
 (``dr_from_strips=False``) but its effect on the strip pairs is carried at the current
 estimate, never dropped.
 """

@@ -439,9 +439,10 @@ def test_bcit_sigmas_honest(bcit_mission, bcit_calibration):
 @pytest.mark.bcit
 @pytest.mark.xfail(strict=False, reason="physically limited: on bcit pitch is told from the along-track "
                    "lever arm only by the two flying heights (correlation -0.93), and the simulated "
-                   "GNSS/INS errors (2 cm, 5.4\" Gauss-Markov) leave an honest pitch sigma of 9-17\"; over "
-                   "seeds 1-5 the error is 15, 21, 10, 5, 12\" (all within 1.7 sigma): see "
-                   "benchmarks/montecarlo_calibration.py and docs/calibration.md")
+                   "GNSS/INS errors (2 cm, 5.4\" Gauss-Markov) leave an honest pitch sigma of 12-17\"; over "
+                   "eight Monte Carlo seeds the error is 14, 21, 11, 5, 6, 8, 17, 19\" (RMS error/sigma "
+                   "0.99, all within 1.4 sigma): see benchmarks/montecarlo_calibration.py and "
+                   "docs/calibration.md")
 def test_bcit_pitch_within_10_arcsec(bcit_mission, bcit_calibration):
     res, _, _ = bcit_calibration
     j = PARAM_NAMES.index("dw")
