@@ -45,20 +45,23 @@ def main(mission_dir=None):
     print(f"calibrate: wall {wall:.1f} s, CPU {cpu:.1f} s, peak RSS {_peak_mb():.0f} MB "
           f"(after reading {mem0:.0f} MB), points used {used:,} of {sum(s.n for s in strips):,}, "
           f"point-patch pairs {res.q:,}, iterations {res.iterations}, load {os.getloadavg()[0]:.1f}")
-    # apply vs laspy read + write of the same file
+    # apply vs laspy read + write of the same file (best of three runs each: the machine's
+    # other jobs and the page cache make single runs vary by 30 %)
     path = m.strip_paths[0]
     out = Path(tempfile.mkdtemp(prefix="bench_apply_"))
-    w0 = time.perf_counter()
-    las = laspy.read(path)
-    las.write(out / "plain.laz")
-    t_plain = time.perf_counter() - w0
-    w0 = time.perf_counter()
-    s = read_las(path)
-    xyz, corr = apply_calibration(s, traj, res)
-    write_las(out / "applied.laz", s, xyz=xyz)
-    t_apply = time.perf_counter() - w0
-    print(f"apply {s.n:,} points: {t_apply:.2f} s; laspy read+write {t_plain:.2f} s; "
-          f"speed ratio {t_plain / t_apply:.2f} (target >= 0.5)")
+    t_plain, t_apply = [], []
+    for _ in range(3):
+        w0 = time.perf_counter()
+        las = laspy.read(path)
+        las.write(out / "plain.laz")
+        t_plain.append(time.perf_counter() - w0)
+        w0 = time.perf_counter()
+        s = read_las(path)
+        xyz, corr = apply_calibration(s, traj, res)
+        write_las(out / "applied.laz", s, xyz=xyz)
+        t_apply.append(time.perf_counter() - w0)
+    print(f"apply {s.n:,} points: {min(t_apply):.2f} s; laspy read+write {min(t_plain):.2f} s; "
+          f"speed ratio {min(t_plain) / min(t_apply):.2f} (target >= 0.5; best of 3 runs each)")
 
 
 if __name__ == "__main__":

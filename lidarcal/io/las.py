@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import copy
 import logging
+from collections.abc import MutableMapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Dict, Iterable, List, Optional
@@ -51,6 +52,59 @@ def _parse_crs(header):
         return None
 
 
+class LazyDims(MutableMapping):
+    """The dimensions of a ``laspy.LasData`` as name -> array, each read on first access.
+
+    Decision: unpacking every bit field of a LAZ file (return numbers, flags, classification,
+    ...) costs almost as much as decompressing it, and ``apply`` needs none of them; so a
+    :class:`Strip` read from a file fetches a dimension only when asked. Behaves as the dict
+    of earlier versions: ``scan_angle`` in degrees, assignments and deletions stay local.
+    """
+
+    def __init__(self, las):
+        self._las = las
+        self._cache: Dict[str, np.ndarray] = {}
+        names = [n for n in las.point_format.dimension_names if n not in _COORDS and n != "gps_time"]
+        self._keys = names + (["scan_angle"] if "scan_angle_rank" in names and "scan_angle" not in names
+                              else [])
+
+    def __getitem__(self, key):
+        if key in self._cache:
+            return self._cache[key]
+        if key not in self._keys:
+            raise KeyError(key)
+        if key == "scan_angle":
+            if "scan_angle_rank" in self._las.point_format.dimension_names:
+                value = np.asarray(self._las["scan_angle_rank"]).astype(np.float64)
+            else:
+                value = np.asarray(self._las["scan_angle"]).astype(np.float64) * SCAN_ANGLE_STEP_14
+        else:
+            value = np.asarray(self._las[key])
+        self._cache[key] = value
+        return value
+
+    def __setitem__(self, key, value):
+        self._cache[key] = value
+        if key not in self._keys:
+            self._keys.append(key)
+
+    def __delitem__(self, key):
+        self._keys.remove(key)
+        self._cache.pop(key, None)
+
+    def __iter__(self):
+        return iter(list(self._keys))
+
+    def __len__(self):
+        return len(self._keys)
+
+    def __contains__(self, key):
+        return key in self._keys
+
+    def __repr__(self):
+        return f"LazyDims({self._keys})"
+
+
 @dataclass
 class Strip:
     """A point cloud (one flight line, or one file) as numpy arrays.
@@ -76,7 +130,7 @@ class Strip:
             self.gps_time = np.asarray(self.gps_time, dtype=np.float64)
             if self.gps_time.shape != (self.n,):
                 raise InputError(f"gps_time has {self.gps_time.size} values for {self.n} points")
-        for key, arr in self.dims.items():
+        for key, arr in ({} if isinstance(self.dims, LazyDims) else self.dims).items():
             if len(arr) != self.n:
                 raise InputError(f"dimension {key} has {len(arr)} values for {self.n} points")
         if not self.name and self.path:
@@ -161,20 +215,10 @@ def strip_from_lasdata(las, path: Optional[str] = None) -> Strip:
     """Build a :class:`Strip` from a ``laspy.LasData``."""
     header = las.header
     xyz = np.column_stack([np.asarray(las.x, float), np.asarray(las.y, float), np.asarray(las.z, float)])
-    dims: Dict[str, np.ndarray] = {}
     gps_time = None
-    for name in las.point_format.dimension_names:
-        if name in _COORDS:
-            continue
-        arr = np.asarray(las[name])
-        if name == "gps_time":
-            gps_time = arr.astype(np.float64)
-            continue
-        dims[name] = arr
-    if "scan_angle_rank" in dims:
-        dims["scan_angle"] = dims["scan_angle_rank"].astype(np.float64)
-    elif "scan_angle" in dims:
-        dims["scan_angle"] = dims["scan_angle"].astype(np.float64) * SCAN_ANGLE_STEP_14
+    if "gps_time" in las.point_format.dimension_names:
+        gps_time = np.asarray(las["gps_time"], dtype=np.float64)
+    dims = LazyDims(las)
     return Strip(xyz=xyz, gps_time=gps_time, dims=dims, crs=_parse_crs(header),
                  time_system=_time_system(header), path=path, las=las)
 
@@ -231,6 +275,21 @@ def _fit_offsets(las, xyz: np.ndarray) -> None:
         h.offsets = np.floor((lo + hi) / 2.0)
 
 
+def _set_xyz(las, xyz: np.ndarray) -> None:
+    """Store ``xyz`` as the raw integers of ``las`` (laspy's rounding), keeping the scale and
+    moving the offset only when the coordinates would overflow (:func:`_fit_offsets`)."""
+    scales = np.asarray(las.header.scales, float)
+    offsets = np.asarray(las.header.offsets, float)
+    raw = [np.round((xyz[:, j] - offsets[j]) / scales[j]) for j in range(3)]
+    limit = 2 ** 31 - 2
+    if any(r.min() < -limit or r.max() > limit for r in raw):
+        _fit_offsets(las, xyz)
+        offsets = np.asarray(las.header.offsets, float)
+        raw = [np.round((xyz[:, j] - offsets[j]) / scales[j]) for j in range(3)]
+    for name, r in zip("XYZ", raw):
+        las[name] = r.astype(np.int32)
+
+
 def write_las(path, template: Strip, xyz=None, dims: Optional[Dict[str, np.ndarray]] = None,
               extra_dims: Optional[Dict[str, np.ndarray]] = None, crs=None,
               point_format: Optional[int] = None) -> Path:
@@ -275,11 +334,7 @@ def write_las(path, template: Strip, xyz=None, dims: Optional[Dict[str, np.ndarr
         xyz = np.asarray(xyz, float).reshape(-1, 3)
         if xyz.shape[0] != n:
             raise InputError(f"xyz has {xyz.shape[0]} points for {n}")
-        _fit_offsets(las, xyz)
-        scales = np.asarray(las.header.scales, float)
-        offsets = np.asarray(las.header.offsets, float)
-        for j, name in enumerate("XYZ"):   # raw integers directly (same rounding as laspy)
-            las[name] = np.round((xyz[:, j] - offsets[j]) / scales[j]).astype(np.int32)
+        _set_xyz(las, xyz)
     pfid = las.header.point_format.id
     for key, arr in dims.items():
         if key == "scan_angle":
