@@ -195,7 +195,9 @@ def strip_pair_transform(strip_a_xyz, strip_b_xyz, *, max_distance: float = 1.5,
     (a transform needs spread, not every point). B denser than ``max_density`` points per m^2
     is thinned at random to it (the 8-point patch planes then span ~1.2 m instead of a few
     decimetres of noise). Iteration stops when the translation update and the rotation update
-    times the overlap radius are both below ``tol`` metres. Raises :class:`InputError` when
+    times the overlap radius are both below ``tol`` metres, or, from the sixth iteration on, when
+    they no longer contract (an update above 0.8 of the previous one and below 5 tol: the
+    jitter of re-selected point-patch pairs). Raises :class:`InputError` when
     the strips do not overlap and :class:`DegenerateError` when too few point-patch pairs are
     found.
     """
@@ -242,6 +244,7 @@ def strip_pair_transform(strip_a_xyz, strip_b_xyz, *, max_distance: float = 1.5,
     rms_before = mean_before = float("nan")
     n_before = 0
     it = 0
+    prev_update = float("inf")
     for it in range(1, max_iterations + 1):
         check(cancel)
         tick(progress, (it - 1) / (max_iterations + 1), f"ICPatch iteration {it}")
@@ -270,9 +273,17 @@ def strip_pair_transform(strip_a_xyz, strip_b_xyz, *, max_distance: float = 1.5,
         dR = Rotation.from_rotvec(dtheta).as_matrix()
         T = dT + dR @ T
         R = dR @ R
-        if np.linalg.norm(dT) < tol and np.linalg.norm(dtheta) * radius < tol:
+        update = max(float(np.linalg.norm(dT)), float(np.linalg.norm(dtheta)) * radius)
+        if update < tol:
             converged = True
             break
+        if it >= 6 and update < 5 * tol and update > 0.8 * prev_update:
+            # no longer contracting: the updates are the jitter of re-selected point-patch
+            # pairs (about a millimetre), below which iterating does not improve the estimate
+            log.info("ICPatch stopped at the matching noise (update %.2g m) after %d iterations", update, it)
+            converged = True
+            break
+        prev_update = update
     # final matching at the estimate: rms_after, n, sigmas
     moved = centroid + T + (a - centroid) @ R.T
     idx, nrm, dist = _match(tiles, surfaces, moved, opts)
