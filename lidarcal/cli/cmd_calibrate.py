@@ -31,6 +31,34 @@ def _option_pairs(items):
     return out
 
 
+def _error_model(args) -> dict:
+    """Engine options of the GNSS/INS error model from --gnss-sigma/--gnss-tau/--ins-sigma/--ins-tau."""
+    from ..errors import InputError
+
+    def pair(text, flag):
+        try:
+            a, b = (float(v) for v in text.split(","))
+        except ValueError:
+            raise InputError(f"{flag} {text!r}: give two numbers separated by a comma, e.g. {flag} "
+                             + ("0.02,0.03" if flag == "--gnss-sigma" else "9,18")) from None
+        if a < 0 or b < 0:
+            raise InputError(f"{flag} {text!r}: sigmas cannot be negative")
+        return a, b
+
+    out = {}
+    if getattr(args, "gnss_sigma", None):
+        h, v = pair(args.gnss_sigma, "--gnss-sigma")
+        out["position_sigma_m"] = (h, h, v)
+    if getattr(args, "ins_sigma", None):
+        rp, hd = pair(args.ins_sigma, "--ins-sigma")
+        out["attitude_sigma_deg"] = (rp / 3600.0, rp / 3600.0, hd / 3600.0)
+    if getattr(args, "gnss_tau", None) is not None:
+        out["position_tau_s"] = args.gnss_tau
+    if getattr(args, "ins_tau", None) is not None:
+        out["attitude_tau_s"] = args.ins_tau
+    return out
+
+
 def register(sub) -> None:
     p = sub.add_parser("calibrate", help="estimate the LiDAR system biases (Habib 2011 quasi-rigorous)",
                        description="Estimate dX, dY, dZ, dw, dphi, dk, dr, dS from overlapping strips "
@@ -47,6 +75,14 @@ def register(sub) -> None:
     p.add_argument("--report", help="HTML report to write")
     p.add_argument("--option", action="append", metavar="KEY=VALUE",
                    help="engine option (see docs/calibration.md), repeatable, e.g. max_distance=1.0")
+    g = p.add_argument_group("GNSS/INS error model (the honest sigmas; from the trajectory's processing "
+                             "report; defaults: a post-processed POS AV 610 class solution)")
+    g.add_argument("--gnss-sigma", metavar="H,V", help="GNSS position error, 1 sigma, horizontal and "
+                                                       "vertical (m); default 0.02,0.03")
+    g.add_argument("--gnss-tau", type=float, metavar="S", help="GNSS error correlation time (s); default 30")
+    g.add_argument("--ins-sigma", metavar="RP,HEADING", help="INS attitude error, 1 sigma, roll/pitch and "
+                                                             "heading (arc-seconds); default 9,18")
+    g.add_argument("--ins-tau", type=float, metavar="S", help="INS error correlation time (s); default 60")
     p.set_defaults(func=run_calibrate)
 
     a = sub.add_parser("apply", help="apply a calibration to a strip (Habib Eq. 13)",
@@ -78,8 +114,10 @@ def run_calibrate(args) -> int:
     traj = load_trajectory_for(args, strips[0].crs)
     control = read_control(args.control) if args.control else None
     prog = None if args.no_progress else progress_bar("calibrate")
+    options = _error_model(args)
+    options.update(_option_pairs(args.option))
     res = calibrate(strips, traj, control=control, pairs=args.pairs, params=args.params,
-                    progress=prog, **_option_pairs(args.option))
+                    progress=prog, **options)
     res.inputs["files"] = [str(s) for s in args.strips]
     res.inputs["trajectory"] = str(args.trajectory)
     res.inputs["control_file"] = args.control
