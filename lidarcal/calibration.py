@@ -314,10 +314,7 @@ class _TileCache:
         self.tin = None
         self.tree = None
         self.tin_idx = None
-
-
-
-
+        self.tree2 = None   # 2D kd-tree (control: carrying the control into the strip's frame)
 
 
 def _select_params(params) -> Optional[np.ndarray]:
