@@ -56,13 +56,18 @@ def _simulator_hash() -> str:
     return h.hexdigest()[:10]
 
 
-def _mission(tmp_path_factory, preset: str, zero: bool, seed: int = 1):
+# GNSS/INS errors switched off (everything else of the preset kept): the mission on which the
+# bias tolerances are not limited by the navigation errors
+NO_NAV = {"gnss_sigma_m": [0.0, 0.0, 0.0], "ins_sigma_deg": [0.0, 0.0, 0.0]}
+
+
+def _mission(tmp_path_factory, preset: str, zero: bool, seed: int = 1, overrides=None, tag: str = ""):
     """A simulated mission, made once and cached in $LIDARCAL_TEST_CACHE (default
     tests/.cache, git-ignored) under a key that includes a hash of the simulator's code."""
     from lidarcal.simulate import Mission, simulate
 
     cache = os.environ.get("LIDARCAL_TEST_CACHE")
-    name = f"{preset}-{'zero' if zero else 'biased'}-seed{seed}-{_simulator_hash()}"
+    name = f"{preset}-{'zero' if zero else 'biased'}{tag}-seed{seed}-{_simulator_hash()}"
     root = Path(cache) if cache else REPO / "tests" / ".cache" / "missions"
     out = root / name
     marker = out / ".complete"
@@ -76,7 +81,7 @@ def _mission(tmp_path_factory, preset: str, zero: bool, seed: int = 1):
                 from lidarcal.biasmodel import PARAM_NAMES
 
                 biases = {k: 0.0 for k in PARAM_NAMES}
-            simulate(preset=preset, out_dir=out, seed=seed, biases=biases)
+            simulate(preset=preset, out_dir=out, seed=seed, biases=biases, overrides=overrides)
             marker.write_text("ok\n")
     return Mission.load(out)
 
@@ -99,3 +104,8 @@ def bcit_mission(tmp_path_factory):
 @pytest.fixture(scope="session")
 def bcit_mission_zero(tmp_path_factory):
     return _mission(tmp_path_factory, "bcit", zero=True)
+
+
+@pytest.fixture(scope="session")
+def bcit_mission_nonav(tmp_path_factory):
+    return _mission(tmp_path_factory, "bcit", zero=False, overrides=NO_NAV, tag="-nonav")

@@ -457,6 +457,25 @@ def test_bcit_pitch_within_10_arcsec(bcit_mission, bcit_calibration):
 
 
 @pytest.mark.bcit
+def test_bcit_without_gnss_ins_errors_meets_every_tolerance(bcit_mission_nonav):
+    """The same bcit mission (scene, flight, attitude wander, range noise, footprint jitter,
+    control) without GNSS/INS errors: every bias, pitch included, inside its tolerance and
+    within 3 reported sigmas. What limits pitch on the full mission is the navigation error,
+    not the estimator (docs/calibration.md)."""
+    from lidarcal.calibration import calibrate
+
+    strips, traj, ctrl = _mission_inputs(bcit_mission_nonav)
+    res = calibrate(strips, traj, control=ctrl)
+    truth = bcit_mission_nonav.delta
+    print(_bias_table(res, truth))
+    for name, tol in TOL.items():
+        j = PARAM_NAMES.index(name)
+        err = abs(res.delta[j] - truth[j])
+        assert res.status[name] == "estimated", (name, res.reasons.get(name))
+        assert err <= tol and err <= 3 * res.sigmas[j], (name, err, tol, res.sigmas[j])
+
+
+@pytest.mark.bcit
 def test_bcit_apply_reaches_noise_floor(bcit_mission, bcit_mission_zero, bcit_calibration):
     from lidarcal.calibration import apply_calibration
     from lidarcal.io.las import read_strips
