@@ -73,10 +73,13 @@ def correction(geom, delta, S: float = 1.0) -> np.ndarray:
     """The (N, 3) ground displacement ``A(x, z, k, beta) @ delta`` of Habib Eq. 8.
 
     ``geom`` is a :class:`lidarcal.trajectory.Geometry` (or anything with x, z, k, beta).
-    Computed without building the (N, 3, 8) array, so it streams through large files.
+    ``delta`` (8,), or (N, 8) for one parameter vector per point (e.g. time-varying GNSS/INS
+    attitude errors acting through the boresight columns). Computed without building the
+    (N, 3, 8) array, so it streams through large files.
     """
     x, z, k, beta = _geometry_arrays(geom)
-    d = np.asarray(delta, float).reshape(8)
+    d = np.asarray(delta, float)
+    d = d.reshape(8) if d.ndim == 1 else d.reshape(-1, 8).T
     dX, dY, dZ, dw, dphi, dk, dr, dS = d
     c, s = np.cos(k), np.sin(k)
     sb = S * beta

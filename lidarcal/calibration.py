@@ -122,6 +122,7 @@ class CalibrationResult:
     history: List[List[float]] = field(default_factory=list)
     timings: dict = field(default_factory=dict)
     version: str = __version__
+    trajectory_errors: List[dict] = field(default_factory=list)
 
     def __post_init__(self):
         self.delta = np.asarray(self.delta, float).reshape(M)
@@ -175,7 +176,7 @@ class CalibrationResult:
             "converged": self.converged, "pairs": self.pairs, "control": self.control,
             "estimability": self.estimability, "warnings": self.warnings,
             "options": self.options, "inputs": self.inputs, "history": self.history,
-            "timings": self.timings,
+            "timings": self.timings, "trajectory_errors": self.trajectory_errors,
         }
 
     def save(self, path) -> Path:
@@ -200,7 +201,8 @@ class CalibrationResult:
                    control=d.get("control"), estimability=d.get("estimability", {}),
                    warnings=d.get("warnings", []), options=d.get("options", {}),
                    inputs=d.get("inputs", {}), history=d.get("history", []),
-                   timings=d.get("timings", {}), version=d.get("version", "?"))
+                   timings=d.get("timings", {}), version=d.get("version", "?"),
+                   trajectory_errors=d.get("trajectory_errors", []))
 
     @classmethod
     def load(cls, path) -> "CalibrationResult":
@@ -224,15 +226,55 @@ def fast_geometry(xyz, t, trajectory, dt: float = 0.5, step: float = 0.01, time_
     return point_geometry(xyz, t, trajectory, dt=dt, check=check, time_system=time_system)
 
 
+def trajectory_error_at(result: CalibrationResult, t) -> np.ndarray:
+    """The estimated GNSS/INS errors (N, 6: shift E, N, U in m; pitch, roll, heading in rad) at
+    GPS times ``t``, interpolated linearly between the nuisance nodes of the strip whose node
+    span covers the times (held constant beyond its ends).
+
+    Raises :class:`InputError` when the calibration holds no estimate for these times (made
+    with ``nuisance=False``, or the points belong to no calibrated strip).
+    """
+    t = np.asarray(t, float)
+    tm = float(np.median(t)) if t.size else 0.0
+    best = None
+    for e in result.trajectory_errors or []:
+        t0, step, k = float(e["t0"]), float(e["step"]), int(e["nodes"])
+        t1 = t0 + step * (k - 1)
+        margin = max(step, 1.0)
+        if t0 - margin <= tm <= t1 + margin:
+            best = e
+            break
+    if best is None:
+        raise InputError("the calibration holds no GNSS/INS error estimate for these points' times; it "
+                         "needs the strips' own calibration made with nuisance=True (the default), or "
+                         "apply without --trajectory-errors")
+    v = np.asarray(best["values"], float).reshape(-1, 6)
+    k, t0, step = v.shape[0], float(best["t0"]), float(best["step"])
+    if k == 1 or step <= 0:
+        return np.repeat(v[:1], t.size, axis=0)
+    f = np.clip((t - t0) / step, 0.0, k - 1.0)
+    j = np.minimum(np.floor(f).astype(np.int64), k - 2)
+    w = (f - j)[:, None]
+    return v[j] * (1.0 - w) + v[j + 1] * w
+
+
 def apply_calibration(strip, trajectory, result: CalibrationResult, dt: Optional[float] = None,
-                      return_geometry: bool = False, workers: int = 2, chunk: int = 250_000):
+                      return_geometry: bool = False, workers: int = 2, chunk: int = 250_000,
+                      trajectory_errors: bool = False):
     """Habib Eq. 13 on every point of ``strip``: returns ``(xyz_corrected (N,3), correction (N,3))``
     (and the per-point :class:`lidarcal.trajectory.Geometry` when ``return_geometry``).
 
     ``correction = A(x, z, k, beta) @ delta_hat`` with x, z, k, beta from the trajectory
     (conventions Section 1, :func:`fast_geometry`); ``xyz_corrected = xyz - correction``.
     The points are processed in chunks of ``chunk`` on ``workers`` threads (numpy releases the
-    GIL; the result does not depend on either). The strip is not modified. Raises
+    GIL; the result does not depend on either).
+
+    ``trajectory_errors``: also remove the GNSS/INS errors the calibration estimated for this
+    strip (its nuisance parameters, :func:`trajectory_error_at`): a ground shift plus the
+    attitude errors through the boresight columns of Eq. 8, i.e. the strip adjustment of the
+    same model. Decision: off by default, because these are estimates of one flight's errors
+    (valid for the strips calibrated, not for other flights) and only their strip-to-strip
+    differences are well determined. The strip is not modified. Raises
     :class:`lidarcal.errors.TimeSpanError` when the trajectory does not cover the points or
     the time systems differ.
     """
@@ -246,10 +288,18 @@ def apply_calibration(strip, trajectory, result: CalibrationResult, dt: Optional
     corr = np.empty((n, 3))
     geoms = {}
 
+    if trajectory_errors:
+        trajectory_error_at(result, t[: min(n, 1000)])   # refuse early, before any work
+
     def _part(a):
         b = min(a + chunk, n)
         g = point_geometry(xyz_in[a:b], t[a:b], trajectory, dt=dt, check=False)
         c = correction(g, result.delta)
+        if trajectory_errors:
+            e = trajectory_error_at(result, t[a:b])
+            ang = np.zeros((b - a, M))
+            ang[:, 3:6] = e[:, 3:6]          # pitch, roll, heading act like dw, dphi, dk
+            c = c + e[:, :3] + correction(g, ang)
         corr[a:b] = c
         np.subtract(xyz_in[a:b], c, out=out[a:b])
         if return_geometry:
@@ -929,6 +979,12 @@ def calibrate(strips, trajectory, control=None, pairs="auto", params=None, progr
             names[i]: dict(zip(NUISANCE_NAMES, nu[o:o + k].mean(axis=0).tolist()))
             for i, (o, k, _) in enumerate(strip_nodes)}
         estimability["nuisance_nodes"] = [k for _, k, _ in strip_nodes]
+        traj_errors = [{"strip": names[i], "t0": float(data[i].t.min()) if data[i].t.size else 0.0,
+                        "step": float(step), "nodes": int(k), "names": list(NUISANCE_NAMES),
+                        "values": nu[o:o + k].tolist()}
+                       for i, (o, k, step) in enumerate(strip_nodes)]
+    else:
+        traj_errors = []
     warnings.extend(est.warnings)
     opts_out = dict(opts)
     opts_out["pairs"] = pairs if isinstance(pairs, str) or pairs is None else [list(map(int, q)) for q in pairs]
@@ -941,6 +997,7 @@ def calibrate(strips, trajectory, control=None, pairs="auto", params=None, progr
         inputs={"strips": names, "points": [int(s.n) for s in strips],
                 "points_used": [int(d.used.size) for d in data],
                 "control_points": 0 if control is None else int(len(control))},
+        trajectory_errors=traj_errors,
         history=history, timings={"calibrate_s": time.perf_counter() - t_start,
                                             "pairs_and_tiles_s": t_pairs, "geometry_s": t_geom,
                                             "iterations_s": t_iter})

@@ -7,7 +7,9 @@
 that was subtracted (metres).
 
 pdalargs: ``trajectory`` and ``calibration`` (calibration.json) required; ``dt`` (s, default
-the calibration's), ``time_system``, ``crs``.
+the calibration's), ``time_system``, ``crs``; ``trajectory_errors`` (default false): also
+remove the GNSS/INS errors the calibration estimated for each strip (``lidarcal apply
+--trajectory-errors``).
 """
 try:
     from pdal_filters import _common as C
@@ -22,7 +24,7 @@ except ImportError:  # loaded by PDAL from a source checkout: the package is the
     _sys.path.insert(0, _os.path.dirname(_here))
     from pdal_filters import _common as C
 
-KEYS = {"calibration": None, "dt": None}
+KEYS = {"calibration": None, "dt": None, "trajectory_errors": False}
 
 
 def reconstruct(ins, outs):
@@ -42,7 +44,8 @@ def reconstruct(ins, outs):
     corr_all = np.empty((n, 3))
     dt = None if args["dt"] in (None, "") else float(args["dt"])
     for strip, idx in parts:
-        xyz, corr = apply_calibration(strip, traj, result, dt=dt)
+        xyz, corr = apply_calibration(strip, traj, result, dt=dt,
+                                      trajectory_errors=C.as_bool(args["trajectory_errors"]))
         xyz_all[idx] = xyz
         corr_all[idx] = corr
     for j, name in enumerate(("X", "Y", "Z")):

@@ -317,6 +317,9 @@ def test_cli_calibrate_apply_and_errors(tmp_path, synth_block, synth_result):
     o_used = json.loads(out.read_text())["options"]
     assert o_used["position_sigma_m"] == [0.015, 0.015, 0.025] and o_used["position_tau_s"] == 45
     np.testing.assert_allclose(o_used["attitude_sigma_deg"], [0.002, 0.002, 0.004])
+    assert main(["apply", "--calibration", str(out), "--trajectory", str(tp), str(paths[0]),
+                 str(tmp_path / "te.laz"), "--trajectory-errors", "--no-progress"]) == 2   # nuisance=False
+    assert not (tmp_path / "te.laz").exists()
     assert main(["calibrate", *map(str, paths), "--trajectory", str(tp), "--out", str(tmp_path / "x.json"),
                  "--gnss-sigma", "0.02", "--no-progress"]) == 2
     assert not (tmp_path / "x.json").exists()
@@ -488,5 +491,32 @@ def test_bcit_apply_reaches_noise_floor(bcit_mission, bcit_mission_zero, bcit_ca
         xyz, _ = apply_calibration(s, traj, res)
         before, after = _rmse(s.xyz, truth[i]["xyz"]), _rmse(xyz, truth[i]["xyz"])
         floor = _rmse(zero[i].xyz, ztruth[i]["xyz"])
-        print(f"{s.name}: before {before:.3f} after {after:.3f} floor {floor:.3f} m")
+        xyz2, _ = apply_calibration(s, traj, res, trajectory_errors=True)
+        adjusted = _rmse(xyz2, truth[i]["xyz"])
+        print(f"{s.name}: before {before:.3f} after {after:.3f} floor {floor:.3f} m; "
+              f"with the estimated GNSS/INS errors removed {adjusted:.3f} m")
         assert after <= 1.2 * floor, (s.name, before, after, floor)
+        # the strip adjustment of the same model: better than the biases alone on every strip
+        assert adjusted < after, (s.name, after, adjusted)
+
+
+def test_trajectory_error_at_interpolates_the_nuisance_nodes():
+    from lidarcal.calibration import CalibrationResult, trajectory_error_at
+
+    vals = np.arange(18, dtype=float).reshape(3, 6)        # three nodes 3 s apart
+    res = CalibrationResult(delta=np.zeros(8), covariance=np.zeros((8, 8)), trajectory_errors=[
+        {"strip": "a", "t0": 100.0, "step": 3.0, "nodes": 3, "values": vals.tolist()},
+        {"strip": "b", "t0": 300.0, "step": 0.0, "nodes": 1, "values": [[1, 2, 3, 4, 5, 6]]}])
+    e = trajectory_error_at(res, np.array([100.0, 101.5, 103.0, 106.0, 107.0, 99.0]))
+    np.testing.assert_allclose(e[0], vals[0])
+    np.testing.assert_allclose(e[1], 0.5 * (vals[0] + vals[1]))
+    np.testing.assert_allclose(e[2], vals[1])
+    np.testing.assert_allclose(e[3], vals[2])
+    np.testing.assert_allclose(e[4], vals[2])            # held beyond the ends
+    np.testing.assert_allclose(e[5], vals[0])
+    np.testing.assert_allclose(trajectory_error_at(res, np.array([300.2]))[0], [1, 2, 3, 4, 5, 6])
+    with pytest.raises(InputError, match="no GNSS/INS error estimate"):
+        trajectory_error_at(res, np.array([200.0]))
+    # the JSON round trip keeps them
+    back = CalibrationResult.from_dict(res.to_dict())
+    assert back.trajectory_errors[0]["values"] == vals.tolist()

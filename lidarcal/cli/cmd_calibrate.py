@@ -94,6 +94,9 @@ def register(sub) -> None:
     a.add_argument("output", help="output LAS/LAZ (never the input)")
     a.add_argument("--extra-dims", action="store_true",
                    help="store the applied correction as extra dimensions corr_x, corr_y, corr_z")
+    a.add_argument("--trajectory-errors", action="store_true",
+                   help="also remove the GNSS/INS errors the calibration estimated for this strip (its "
+                        "nuisance parameters: a strip adjustment of the same flight; docs/calibration.md)")
     a.add_argument("--covariance-sets", action="store_true",
                    help="also write NGA pre-computed covariance sets of the corrected points: the "
                         "calibration covariance propagated through Habib Eq. 13 (CovarianceSetID extra "
@@ -151,7 +154,8 @@ def run_apply(args) -> int:
     res = CalibrationResult.load(args.calibration)
     strip = read_las(args.input)
     traj = load_trajectory_for(args, strip.crs)
-    xyz, corr, geom = apply_calibration(strip, traj, res, return_geometry=True)
+    xyz, corr, geom = apply_calibration(strip, traj, res, return_geometry=True,
+                                        trajectory_errors=args.trajectory_errors)
     extra = None
     if args.extra_dims:
         extra = {"corr_x": corr[:, 0].astype("f4"), "corr_y": corr[:, 1].astype("f4"),

@@ -184,6 +184,9 @@ class ApplyCalibration(LidarcalAlgorithm):
         self.add_file("CALIBRATION", "Calibration result (calibration.json)", CALIB_FILTER)
         self.addParameter(QgsProcessingParameterBoolean("WRITE_CORRECTION", tr("Store the correction as extra "
                                                                               "dimensions"), defaultValue=False))
+        self.addParameter(QgsProcessingParameterBoolean(
+            "TRAJECTORY_ERRORS", tr("Also remove the GNSS/INS errors estimated for these strips (strip "
+                                    "adjustment of the same flight)"), defaultValue=False))
         self.addParameter(QgsProcessingParameterFolderDestination("OUTPUT", tr("Output folder")))
         self.addOutput(QgsProcessingOutputMultipleLayers("STRIPS_OUT", tr("Calibrated strips")))
         self.addOutput(QgsProcessingOutputNumber("MAX_CORRECTION", tr("Largest correction (m)")))
@@ -198,6 +201,7 @@ class ApplyCalibration(LidarcalAlgorithm):
         result = cal.CalibrationResult.load(self.existing_file(parameters, "CALIBRATION", context, "calibration"))
         out_dir = self.out_dir(self.parameterAsString(parameters, "OUTPUT", context))
         extra = self.parameterAsBool(parameters, "WRITE_CORRECTION", context)
+        with_traj = self.parameterAsBool(parameters, "TRAJECTORY_ERRORS", context)
         cancel = bridge.cancel_for(feedback)
         outs, biggest, traj, key = [], 0.0, None, None
         for i, path in enumerate(paths):
@@ -206,7 +210,7 @@ class ApplyCalibration(LidarcalAlgorithm):
             if traj is None or key != (str(strip.crs), strip.time_system):
                 key = (str(strip.crs), strip.time_system)
                 traj = traj_mod.read_trajectory(traj_path, crs=strip.crs, time_system=strip.time_system)
-            xyz, corr = cal.apply_calibration(strip, traj, result)
+            xyz, corr = cal.apply_calibration(strip, traj, result, trajectory_errors=with_traj)
             stem = os.path.splitext(os.path.basename(path))[0]
             ext = os.path.splitext(path)[1].lower() or ".laz"
             dst = os.path.join(out_dir, stem + "_calibrated" + ext)
