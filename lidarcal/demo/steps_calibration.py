@@ -49,7 +49,11 @@ def run(ctx, report) -> None:
             t = truth[i]["xyz"]
             before = float(np.sqrt(np.mean(np.sum((s.xyz - t) ** 2, axis=1))))
             after = float(np.sqrt(np.mean(np.sum((xyz - t) ** 2, axis=1))))
-            rows.append([s.name, s.n, f"{before:.3f}", f"{after:.3f}"])
+            row = [s.name, s.n, f"{before:.3f}", f"{after:.3f}"]
+            if res.trajectory_errors:   # the strip adjustment of the same model (apply --trajectory-errors)
+                adj, _ = apply_calibration(s, traj, res, trajectory_errors=True)
+                row.append(f"{float(np.sqrt(np.mean(np.sum((adj - t) ** 2, axis=1)))):.3f}")
+            rows.append(row)
     t_apply = time.perf_counter() - t1
     ctx.products["corrected_strips"] = corrected
 
@@ -70,7 +74,10 @@ def run(ctx, report) -> None:
     report.table(tab, ["parameter", "status", "injected", "estimated", "sigma", "|error|/sigma", "unit"],
                  caption="Recovered biases against the injected truth (Habib Table 2 style)")
     if rows:
-        report.table(rows, ["strip", "points", "3D RMSE to truth before (m)", "after (m)"],
+        head = ["strip", "points", "3D RMSE to truth before (m)", "after (m)"]
+        if len(rows[0]) > 4:
+            head.append("after, estimated GNSS/INS errors also removed (m)")
+        report.table(rows, head,
                      caption="Reconstruction (Habib Eq. 13) against the simulator's true coordinates")
     try:
         from ..quality import calibration_report
