@@ -226,36 +226,48 @@ def fast_geometry(xyz, t, trajectory, dt: float = 0.5, step: float = 0.01, time_
     return point_geometry(xyz, t, trajectory, dt=dt, check=check, time_system=time_system)
 
 
-def trajectory_error_at(result: CalibrationResult, t) -> np.ndarray:
+def trajectory_error_at(result: CalibrationResult, t, max_gap_s: float = 30.0) -> np.ndarray:
     """The estimated GNSS/INS errors (N, 6: shift E, N, U in m; pitch, roll, heading in rad) at
-    GPS times ``t``, interpolated linearly between the nuisance nodes of the strip whose node
-    span covers the times (held constant beyond its ends).
+    GPS times ``t``, interpolated linearly between the nuisance nodes.
 
-    Raises :class:`InputError` when the calibration holds no estimate for these times (made
-    with ``nuisance=False``, or the points belong to no calibrated strip).
+    Each point takes the calibrated strip whose node span is nearest in time (so a file
+    holding several flight lines is handled point by point); beyond the span's ends, where
+    the strip had no correspondences, the end values are held. Decision: up to ``max_gap_s``
+    (30 s, about the GNSS correlation time) from a span; farther the estimate says nothing.
+    Raises :class:`InputError` for points farther from every span (the calibration was made
+    with ``nuisance=False``, or the points belong to another flight).
     """
-    t = np.asarray(t, float)
-    tm = float(np.median(t)) if t.size else 0.0
-    best = None
-    for e in result.trajectory_errors or []:
-        t0, step, k = float(e["t0"]), float(e["step"]), int(e["nodes"])
-        t1 = t0 + step * (k - 1)
-        margin = max(step, 1.0)
-        if t0 - margin <= tm <= t1 + margin:
-            best = e
-            break
-    if best is None:
-        raise InputError("the calibration holds no GNSS/INS error estimate for these points' times; it "
-                         "needs the strips' own calibration made with nuisance=True (the default), or "
-                         "apply without --trajectory-errors")
-    v = np.asarray(best["values"], float).reshape(-1, 6)
-    k, t0, step = v.shape[0], float(best["t0"]), float(best["step"])
-    if k == 1 or step <= 0:
-        return np.repeat(v[:1], t.size, axis=0)
-    f = np.clip((t - t0) / step, 0.0, k - 1.0)
-    j = np.minimum(np.floor(f).astype(np.int64), k - 2)
-    w = (f - j)[:, None]
-    return v[j] * (1.0 - w) + v[j + 1] * w
+    t = np.asarray(t, float).reshape(-1)
+    entries = list(result.trajectory_errors or [])
+    if entries and t.size:
+        spans = np.array([[float(e["t0"]), float(e["t0"]) + float(e["step"]) * (int(e["nodes"]) - 1)]
+                          for e in entries])
+        dist = np.maximum(np.maximum(spans[None, :, 0] - t[:, None], t[:, None] - spans[None, :, 1]), 0.0)
+        owner = np.argmin(dist, axis=1)
+        far = dist[np.arange(t.size), owner] > max_gap_s
+    else:
+        owner = np.zeros(t.size, np.int64)
+        far = np.ones(t.size, bool)
+    if far.any():
+        raise InputError(f"the calibration holds no GNSS/INS error estimate for {int(far.sum())} of "
+                         f"{t.size} points (their GPS times lie more than {max_gap_s:g} s from every "
+                         "calibrated strip); it needs the calibration of these very strips made with "
+                         "nuisance=True (the default), or apply without --trajectory-errors")
+    out = np.zeros((t.size, 6))
+    for i, e in enumerate(entries):
+        sel = owner == i
+        if not sel.any():
+            continue
+        v = np.asarray(e["values"], float).reshape(-1, 6)
+        k, t0, step = v.shape[0], float(e["t0"]), float(e["step"])
+        if k == 1 or step <= 0:
+            out[sel] = v[0]
+            continue
+        f = np.clip((t[sel] - t0) / step, 0.0, k - 1.0)
+        jj = np.minimum(np.floor(f).astype(np.int64), k - 2)
+        w = (f - jj)[:, None]
+        out[sel] = v[jj] * (1.0 - w) + v[jj + 1] * w
+    return out
 
 
 def apply_calibration(strip, trajectory, result: CalibrationResult, dt: Optional[float] = None,
@@ -289,7 +301,7 @@ def apply_calibration(strip, trajectory, result: CalibrationResult, dt: Optional
     geoms = {}
 
     if trajectory_errors:
-        trajectory_error_at(result, t[: min(n, 1000)])   # refuse early, before any work
+        trajectory_error_at(result, t[:: max(1, n // 10_000)])   # refuse early, before any work
 
     def _part(a):
         b = min(a + chunk, n)

@@ -507,7 +507,7 @@ def test_trajectory_error_at_interpolates_the_nuisance_nodes():
     res = CalibrationResult(delta=np.zeros(8), covariance=np.zeros((8, 8)), trajectory_errors=[
         {"strip": "a", "t0": 100.0, "step": 3.0, "nodes": 3, "values": vals.tolist()},
         {"strip": "b", "t0": 300.0, "step": 0.0, "nodes": 1, "values": [[1, 2, 3, 4, 5, 6]]}])
-    e = trajectory_error_at(res, np.array([100.0, 101.5, 103.0, 106.0, 107.0, 99.0]))
+    e = trajectory_error_at(res, np.array([100.0, 101.5, 103.0, 106.0, 120.0, 90.0]))
     np.testing.assert_allclose(e[0], vals[0])
     np.testing.assert_allclose(e[1], 0.5 * (vals[0] + vals[1]))
     np.testing.assert_allclose(e[2], vals[1])
@@ -516,7 +516,10 @@ def test_trajectory_error_at_interpolates_the_nuisance_nodes():
     np.testing.assert_allclose(e[5], vals[0])
     np.testing.assert_allclose(trajectory_error_at(res, np.array([300.2]))[0], [1, 2, 3, 4, 5, 6])
     with pytest.raises(InputError, match="no GNSS/INS error estimate"):
-        trajectory_error_at(res, np.array([200.0]))
+        trajectory_error_at(res, np.array([200.0]))         # 94 s from strip a, 100 s from b
+    # a file holding both flight lines: each point takes its own strip's errors
+    both = trajectory_error_at(res, np.array([101.5, 300.2, 107.0]))
+    np.testing.assert_allclose(both, [0.5 * (vals[0] + vals[1]), [1, 2, 3, 4, 5, 6], vals[2]])
     # the JSON round trip keeps them
     back = CalibrationResult.from_dict(res.to_dict())
     assert back.trajectory_errors[0]["values"] == vals.tolist()
