@@ -378,6 +378,44 @@ class _TileCache:
         self.tin_idx = None
         self.tree2 = None   # 2D kd-tree (control: carrying the control into the strip's frame)
 
+    def build(self, surf, tin_idx=None) -> bool:
+        """Build (once) the TIN of ``surf[tin_idx]`` and the kd-tree of ``surf``; False when
+        the points cannot be triangulated (collinear or too few)."""
+        if self.tin is None:
+            from scipy.spatial import QhullError
+
+            self.tin_idx = np.arange(surf.shape[0]) if tin_idx is None else tin_idx
+            try:
+                self.tin = triangulate(surf[self.tin_idx, :2])
+            except (QhullError, ValueError):
+                self.tin = False
+            self.tree = cKDTree(surf)
+        return self.tin is not False
+
+
+def error_model_options(gnss_sigma_h=None, gnss_sigma_v=None, gnss_tau_s=None,
+                        ins_sigma_rp_arcsec=None, ins_sigma_heading_arcsec=None,
+                        ins_tau_s=None) -> dict:
+    """Calibration options of the GNSS/INS error model from the figures of a trajectory
+    processing report: position sigmas (m), attitude sigmas (arc-seconds: roll/pitch and
+    heading), correlation times (s). A pair left at None keeps the defaults (``DEFAULTS``)."""
+    out = {}
+    if gnss_sigma_h is not None or gnss_sigma_v is not None:
+        d = DEFAULTS["position_sigma_m"]
+        h = d[0] if gnss_sigma_h is None else float(gnss_sigma_h)
+        v = d[2] if gnss_sigma_v is None else float(gnss_sigma_v)
+        out["position_sigma_m"] = (h, h, v)
+    if ins_sigma_rp_arcsec is not None or ins_sigma_heading_arcsec is not None:
+        d = DEFAULTS["attitude_sigma_deg"]
+        rp = d[0] if ins_sigma_rp_arcsec is None else float(ins_sigma_rp_arcsec) / 3600.0
+        hd = d[2] if ins_sigma_heading_arcsec is None else float(ins_sigma_heading_arcsec) / 3600.0
+        out["attitude_sigma_deg"] = (rp, rp, hd)
+    if gnss_tau_s is not None:
+        out["position_tau_s"] = float(gnss_tau_s)
+    if ins_tau_s is not None:
+        out["attitude_tau_s"] = float(ins_tau_s)
+    return out
+
 
 def _select_params(params) -> Optional[np.ndarray]:
     if params is None:
@@ -507,19 +545,13 @@ def _pair_tile_task(sa: _StripData, sb: _StripData, ca, cb, tile, cache: _TileCa
     lb = sb.local(tile.idx_b)
     surf = sb.xyz[lb]
     if cache.tin is None:
-        from scipy.spatial import QhullError
         # TIN on at most tin_points of S2 (about 4 per S1 point), plane fits on all of them
         cap = max(int(opts["tin_points"]), 4 * la.size)
+        tin_idx = None
         if lb.size > cap:
             r = np.random.default_rng(abs(hash(tile.key)) % (2 ** 32))
-            cache.tin_idx = np.sort(r.choice(lb.size, cap, replace=False))
-        else:
-            cache.tin_idx = np.arange(lb.size)
-        try:
-            cache.tin = triangulate(surf[cache.tin_idx, :2])
-        except (QhullError, ValueError):
-            cache.tin = False
-        cache.tree = cKDTree(surf)
+            tin_idx = np.sort(r.choice(lb.size, cap, replace=False))
+        cache.build(surf, tin_idx)
     if cache.tin is False:
         return None
     field_b = _linear_field(surf, cb[lb]) if np.any(delta) else (lambda p: 0.0)
@@ -569,14 +601,7 @@ def _control_task(si: int, sd: _StripData, cs, ctrl_xyz, near_local, delta, scal
         return None
     surf = sd.xyz[near_local]
     cache = cache if cache is not None else _TileCache()
-    if cache.tin is None:
-        from scipy.spatial import QhullError
-        try:
-            cache.tin = triangulate(surf[:, :2])
-        except (QhullError, ValueError):
-            cache.tin = False
-        cache.tree = cKDTree(surf)
-    if cache.tin is False:
+    if not cache.build(surf):
         return None
     cor = point_to_patch(ctrl_xyz + _control_field(surf, cs[near_local], ctrl_xyz, delta, cache), surf,
                          tin=cache.tin, tree=cache.tree, **_search_opts(opts))

@@ -45,18 +45,14 @@ def _error_model(args) -> dict:
             raise InputError(f"{flag} {text!r}: sigmas cannot be negative")
         return a, b
 
-    out = {}
+    from ..calibration import error_model_options
+
+    h = v = rp = hd = None
     if getattr(args, "gnss_sigma", None):
         h, v = pair(args.gnss_sigma, "--gnss-sigma")
-        out["position_sigma_m"] = (h, h, v)
     if getattr(args, "ins_sigma", None):
         rp, hd = pair(args.ins_sigma, "--ins-sigma")
-        out["attitude_sigma_deg"] = (rp / 3600.0, rp / 3600.0, hd / 3600.0)
-    if getattr(args, "gnss_tau", None) is not None:
-        out["position_tau_s"] = args.gnss_tau
-    if getattr(args, "ins_tau", None) is not None:
-        out["attitude_tau_s"] = args.ins_tau
-    return out
+    return error_model_options(h, v, getattr(args, "gnss_tau", None), rp, hd, getattr(args, "ins_tau", None))
 
 
 def register(sub) -> None:

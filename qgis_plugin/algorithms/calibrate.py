@@ -26,11 +26,9 @@ GNSS_INS = (("GNSS_SIGMA_H", "GNSS horizontal error, 1 sigma (m)", 0.02, 0.0),
 def gnss_ins_options(alg, parameters, context):
     """Engine options of the GNSS/INS error model from the algorithm's advanced parameters."""
     v = {k: alg.parameterAsDouble(parameters, k, context) for k, _l, _d, _m in GNSS_INS}
-    return {"position_sigma_m": (v["GNSS_SIGMA_H"], v["GNSS_SIGMA_H"], v["GNSS_SIGMA_V"]),
-            "position_tau_s": v["GNSS_TAU"],
-            "attitude_sigma_deg": (v["INS_SIGMA_RP"] / 3600.0, v["INS_SIGMA_RP"] / 3600.0,
-                                   v["INS_SIGMA_H"] / 3600.0),
-            "attitude_tau_s": v["INS_TAU"]}
+    return bridge.engine("calibration").error_model_options(
+        v["GNSS_SIGMA_H"], v["GNSS_SIGMA_V"], v["GNSS_TAU"], v["INS_SIGMA_RP"], v["INS_SIGMA_H"],
+        v["INS_TAU"])
 
 
 def read_inputs(alg, parameters, context, with_control=True, split=True):
