@@ -431,13 +431,11 @@ def rebuild_trajectory(strips, progress=None, **options) -> RebuiltTrajectory:
         name = f"{s.name or 'points'}" + (f"#{pid}" if pid is not None else "")
         if beams.n < int(o["min_pulses"]):
             raise InputError(f"{name} ({t.min():.2f}-{t.max():.2f} s): " + _too_few(beams.n, counts, o))
-        t0 = np.floor(t.min() / rate) * rate
-        t1 = np.ceil(t.max() / rate) * rate
-        fit = fit_line(beams, t_range=(t0, t1), counts=counts, **{kk: o[kk] for kk in DEFAULTS})
-        ep = np.arange(t0, t1 + 0.5 * rate, rate)
-        ep = ep[(ep >= t0 - 1e-9) & (ep <= t1 + 1e-9)]
-        if ep.size < 2:
-            ep = np.array([t0, t0 + rate])
+        # integer epoch numbers: np.arange on 3e8 s values drifts by microseconds
+        k0, k1 = int(np.floor(t.min() / rate)), int(np.ceil(t.max() / rate))
+        ep = np.arange(k0, max(k1, k0 + 1) + 1) * rate
+        ep = ep[(ep <= t.max() + rate) & (ep >= t.min() - rate)]
+        fit = fit_line(beams, t_range=(ep[0], ep[-1]), counts=counts, **{kk: o[kk] for kk in DEFAULTS})
         xyz = fit.position(ep)
         sig = fit.sigma(ep)
         tb = np.sort(beams.time[fit.inlier])
@@ -497,3 +495,13 @@ def read_rebuild_metadata(path) -> Optional[dict]:
             except json.JSONDecodeError:
                 return {"method": "rebuilt from multiple returns (summary unreadable)"}
     return {"method": "rebuilt from multiple returns"}
+
+
+def rebuild_note(meta: dict) -> str:
+    """One line for reports: the trajectory was rebuilt, from how many pulses, how well."""
+    lines = meta.get("lines") or []
+    sig = meta.get("sigma_3d_median_m")
+    return (f"the trajectory was rebuilt from multiple-return pulses ({meta.get('pulses_used', '?')} pulses "
+            f"over {len(lines)} flight line(s), median 3-D position sigma "
+            f"{'?' if sig is None else f'{sig:.3f}'} m; docs/trajectory-rebuild.md), not delivered by the "
+            "GNSS/INS")

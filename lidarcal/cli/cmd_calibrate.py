@@ -119,6 +119,12 @@ def run_calibrate(args) -> int:
                     progress=prog, **options)
     res.inputs["files"] = [str(s) for s in args.strips]
     res.inputs["trajectory"] = str(args.trajectory)
+    from ..trajectory_rebuild import read_rebuild_metadata, rebuild_note
+
+    rebuilt = read_rebuild_metadata(args.trajectory)
+    if rebuilt is not None:                        # docs/trajectory-rebuild.md
+        res.inputs["trajectory_rebuilt"] = rebuilt
+        res.warnings.append(rebuild_note(rebuilt))
     res.inputs["control_file"] = args.control
     res.save(args.out)
     if args.report:

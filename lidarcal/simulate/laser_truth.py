@@ -31,17 +31,24 @@ def laser_positions(mission, t) -> np.ndarray:
     return origin
 
 
-def canopy_overrides(heights=(800.0, 1100.0, 1400.0), extent_m=(500.0, 500.0), n_trees: int = 900,
+def canopy_overrides(heights=(800.0, 1400.0), extent_m=(600.0, 800.0), n_trees: int = 1500,
                      density: float = 0.4, speed: float = 60.0) -> dict:
-    """Settings overriding the ``small`` preset: one strip per height over ``extent_m``,
-    alternating north/south and east/west, ``n_trees`` crowns (canopy fraction grows with it)."""
+    """Settings overriding the ``small`` preset: a Habib-style block over canopy.
+
+    Per flying height in ``heights`` two strips: at the first height a north/south pair flown
+    in opposite directions along the area's centre; at every further height an east-bound
+    pair, offset by 15 % of the area's height each side of the centre (parallel, same
+    direction). ``n_trees`` crowns (the canopy fraction grows with it), ``density`` pulses/m^2.
+    """
     w, h = extent_m
     strips = []
     for i, H in enumerate(heights):
-        ns = i % 2 == 0
-        off = (i // 2 - 0.5 * ((len(heights) - 1) // 2)) * 0.2 * (w if ns else h)
-        strips.append({"id": i + 1, "center": [w / 2 + (off if ns else 0.0), h / 2 + (0.0 if ns else off)],
-                       "heading_deg": [0.0, 90.0, 180.0, 270.0][i % 4], "length": h if ns else w,
-                       "height": float(H), "speed": speed, "density": density})
-    return {"extent": [0.0, 0.0, w, h], "n_trees": int(n_trees), "n_buildings": 6, "n_control": 8,
+        for j in range(2):
+            if i == 0:
+                spec = {"center": [w / 2, h / 2], "heading_deg": 0.0 if j == 0 else 180.0, "length": h}
+            else:
+                spec = {"center": [w / 2, h / 2 + (j - 0.5) * 0.3 * h], "heading_deg": 90.0, "length": w}
+            spec.update({"id": len(strips) + 1, "height": float(H), "speed": speed, "density": density})
+            strips.append(spec)
+    return {"extent": [0.0, 0.0, w, h], "n_trees": int(n_trees), "n_buildings": 8, "n_control": 12,
             "strips": strips}

@@ -1,0 +1,73 @@
+"""``lidarcal trajectory``: rebuild the laser's path from multiple-return pulses.
+
+Thin wrapper of :func:`lidarcal.trajectory_rebuild.rebuild_trajectory` (docs/trajectory-rebuild.md):
+reads the strips, fits each flight line, writes the CSV atomically (nothing on failure).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+
+def register(sub) -> None:
+    p = sub.add_parser("trajectory", help="rebuild the sensor trajectory from multiple-return pulses",
+                       description="Rebuild the laser positions (GpsTime, X, Y, Z, heading/pitch of the scan "
+                                   "plane, per-epoch sigmas, pulses used) from the first and last returns of "
+                                   "multiple-return pulses, per flight line (point source id, split at time "
+                                   "gaps), by a robust smoothing-spline least-squares fit "
+                                   "(docs/trajectory-rebuild.md). The CSV is read by every command that "
+                                   "takes --trajectory.")
+    p.add_argument("strips", nargs="+", help="LAS/LAZ strips with GPS time and return numbers")
+    p.add_argument("--out", required=True, help="trajectory CSV to write")
+    p.add_argument("--crs", default=None, help="CRS of the points when the LAS has none (e.g. EPSG:32615)")
+    p.add_argument("--knot-spacing", type=float, default=None, metavar="S",
+                   help="spline knot spacing in seconds (default 2)")
+    p.add_argument("--rate", type=float, default=None, metavar="S", help="output epoch spacing in seconds "
+                                                                        "(default 0.1)")
+    p.add_argument("--min-separation", type=float, default=None, metavar="M",
+                   help="shortest first-to-last return distance used (m, default 3)")
+    p.add_argument("--min-pulses", type=int, default=None, metavar="N",
+                   help="fewest usable multiple-return pulses per flight line (default 20)")
+    p.add_argument("--gap", type=float, default=None, metavar="S",
+                   help="a time gap longer than this splits a flight line (s, default 5)")
+    p.add_argument("--robust", choices=("huber", "tukey"), default=None, help="robust weight function "
+                                                                              "(default huber)")
+    p.add_argument("--accel-psd", type=float, default=None, metavar="Q",
+                   help="smoothing: acceleration power spectral density (m^2/s^3, default 0.05)")
+    p.add_argument("--no-attitude", action="store_true", help="do not estimate heading and pitch")
+    p.set_defaults(func=run_trajectory)
+
+
+def run_trajectory(args) -> int:
+    from ..errors import InputError
+    from ..io.las import read_strips
+    from ..trajectory_rebuild import rebuild_trajectory
+    from .common import progress_bar
+
+    out = Path(args.out).resolve()
+    if out in {Path(s).resolve() for s in args.strips}:
+        raise InputError(f"{args.out} is an input strip; choose another output path")
+    strips = read_strips(args.strips)
+    if args.crs:
+        import pyproj
+
+        for s in strips:
+            s.crs = pyproj.CRS.from_user_input(args.crs)
+    opts = {k: v for k, v in (("knot_spacing", args.knot_spacing), ("rate", args.rate),
+                              ("min_separation", args.min_separation), ("min_pulses", args.min_pulses),
+                              ("gap", args.gap), ("robust", args.robust), ("accel_psd", args.accel_psd))
+            if v is not None}
+    if args.no_attitude:
+        opts["attitude"] = False
+    for k in ("knot_spacing", "rate", "min_separation", "gap", "accel_psd"):
+        if k in opts and not opts[k] > 0:
+            raise InputError(f"--{k.replace('_', '-')} must be positive, got {opts[k]}")
+    prog = None if args.no_progress else progress_bar("trajectory")
+    res = rebuild_trajectory(strips, progress=prog, **opts)
+    res.save(args.out)
+    print(f"{'line':28s} {'pulses':>8s} {'multi':>7s} {'used':>7s} {'miss rms':>9s} {'sigma3d':>8s}")
+    for ln in res.lines:
+        print(f"{ln['name'][:28]:28s} {ln['pulses']:8d} {ln['multiple_return_pulses']:7d} {ln['pulses_used']:7d} "
+              f"{ln['beam_miss_rms_m']:9.3f} {ln['sigma_3d_median_m']:8.3f}")
+    print(f"wrote {args.out}: {res.time.size} epochs"
+          + (", heading and pitch of the scan plane" if res.heading is not None else ""))
+    return 0
