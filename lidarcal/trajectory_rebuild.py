@@ -505,3 +505,13 @@ def rebuild_note(meta: dict) -> str:
             f"over {len(lines)} flight line(s), median 3-D position sigma "
             f"{'?' if sig is None else f'{sig:.3f}'} m; docs/trajectory-rebuild.md), not delivered by the "
             "GNSS/INS")
+
+
+def rebuild_to_file(strips, path, progress=None, **options) -> RebuiltTrajectory:
+    """:func:`rebuild_trajectory` and write the CSV (atomically; nothing on failure).
+
+    The one call the adapters (CLI, PDAL stage, QGIS algorithm) make.
+    """
+    res = rebuild_trajectory(strips, progress=progress, **options)
+    res.save(path)
+    return res

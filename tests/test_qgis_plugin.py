@@ -22,7 +22,7 @@ import qgis_harness  # noqa: E402
 # LIDARCAL_UPDATE_SCREENSHOTS=1 writes the README's copies in docs/screenshots instead.
 SHOTS = REPO / "docs" / "screenshots" if os.environ.get("LIDARCAL_UPDATE_SCREENSHOTS") else REPO / "tests" / ".screenshots"
 SHOTS.mkdir(parents=True, exist_ok=True)
-EXPECTED = {"simulate", "calibrate", "apply", "quality", "correct_intensity", "tpu", "dsm", "intensity",
+EXPECTED = {"simulate", "rebuild_trajectory", "calibrate", "apply", "quality", "correct_intensity", "tpu", "dsm", "intensity",
             "classify", "accuracy"}
 
 

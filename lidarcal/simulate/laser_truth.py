@@ -52,3 +52,22 @@ def canopy_overrides(heights=(800.0, 1400.0), extent_m=(600.0, 800.0), n_trees: 
             strips.append(spec)
     return {"extent": [0.0, 0.0, w, h], "n_trees": int(n_trees), "n_buildings": 8, "n_control": 12,
             "strips": strips}
+
+
+def footprint_scatter(mission, strip, sigma_m: float, rng=None):
+    """A copy of ``strip`` with every point moved by N(0, sigma_m^2) across its beam.
+
+    The simulator puts all returns of a pulse on the beam axis; a real footprint (tens of cm
+    wide) returns from anywhere inside it. This displaces each point in the plane normal to
+    the line from its laser origin (:func:`laser_positions`), so the rebuild sees beams whose
+    directions scatter like real ones (docs/trajectory-rebuild.md).
+    """
+    rng = np.random.default_rng(0) if rng is None else rng
+    t = strip.require_time()
+    d = strip.xyz - laser_positions(mission, t)
+    u = d / np.linalg.norm(d, axis=1)[:, None]
+    n = rng.normal(0.0, float(sigma_m), (t.size, 3))
+    n -= (n * u).sum(axis=1)[:, None] * u
+    out = strip.subset(np.arange(strip.n))
+    out.xyz = strip.xyz + n
+    return out

@@ -6,9 +6,10 @@ from .quality import StripQualityReport
 from .rasters import MakeDsm, MakeIntensity
 from .simulate import SimulateMission
 from .tpu import PropagatedUncertainty
+from .trajectory import RebuildTrajectory
 
-ALGORITHMS = [SimulateMission, CalibrateStrips, ApplyCalibration, StripQualityReport, CorrectIntensity,
-              PropagatedUncertainty, MakeDsm, MakeIntensity, MaximumLikelihood, AccuracyAssessment]
+ALGORITHMS = [SimulateMission, RebuildTrajectory, CalibrateStrips, ApplyCalibration, StripQualityReport,
+              CorrectIntensity, PropagatedUncertainty, MakeDsm, MakeIntensity, MaximumLikelihood, AccuracyAssessment]
 
 
 def all_algorithms():
