@@ -58,7 +58,7 @@ MARKER = "# lidarcal trajectory rebuilt from multiple-return pulses (docs/trajec
 META_PREFIX = "# rebuild: "
 
 DEFAULTS = dict(knot_spacing=2.0, rate=0.1, min_separation=3.0, min_pulses=20, gap=5.0,
-                sigma_lateral=0.05, accel_psd=0.05, robust="huber", huber_k=2.0, tukey_c=4.685,
+                sigma_lateral=0.05, accel_psd=0.05, robust="tukey", huber_k=2.0, tukey_c=4.685,
                 iterations=8, attitude=True, attitude_min_pulses=15, attitude_min_spread_deg=10.0)
 
 
@@ -219,7 +219,8 @@ def fit_line(beams: Beams, t_range=None, counts=None, **options) -> LineFit:
     knots, n_int = _knots(t0, t1, spacing)
     nb = knots.size - 4
     centre = beams.last.mean(axis=0)
-    A = beams.last - centre
+    # anchor at the midpoint of the two returns: its error is uncorrelated with the direction's
+    A = 0.5 * (beams.last + beams.first) - centre
     e1, e2 = _plane_basis(beams.u)
     B = _basis(knots, t)                                               # (N, nb)
     # rows: for each pulse and each e: sum_k B_k (e . c_k) = e . A
@@ -232,25 +233,47 @@ def fit_line(beams: Beams, t_range=None, counts=None, **options) -> LineFit:
     keep = vals != 0
     M = sparse.csr_matrix((vals[keep], (rows[keep], cols[keep])), shape=(2 * n, 3 * nb))
     y = np.einsum("ij,ij->i", E, np.repeat(A, 2, axis=0))
+    # along-beam rows for the errors-in-variables correction (see _normal)
+    uvals = (B[:, :, None] * beams.u[:, None, :]).reshape(-1)
+    urows = np.repeat(np.arange(n), 3 * nb)
+    ucols = np.tile(np.arange(3 * nb), n)
+    ukeep = uvals != 0
+    U = sparse.csr_matrix((uvals[ukeep], (urows[ukeep], ucols[ukeep])), shape=(n, 3 * nb))
+    uy = np.einsum("ij,ij->i", beams.u, A)
+    L2 = beams.sep ** 2
+
+    def _normal(w_pulse, s_lat):
+        """Normal equations of sum w |E^T (P - A)|^2, corrected for the noise of the directions.
+
+        With returns ``s_lat`` off the beam axis (per axis) the measured direction scatters
+        by ``2 s_lat^2 / L^2`` per axis, so ``E[I - u u^T] = (I - u0 u0^T)(1 - c/2) + c u0 u0^T``
+        with ``c = 4 s_lat^2 / L^2``: the extra ``c u0 u0^T`` pulls the sensor down the beams
+        towards the ground (attenuation bias of errors in variables, strongest for a narrow fan
+        of scan angles). Subtracting it is the corrected least squares of errors in variables.
+        """
+        w2 = np.repeat(w_pulse, 2)
+        c = w_pulse * 4.0 * s_lat ** 2 / L2
+        N = (M.T @ sparse.diags(w2) @ M - U.T @ sparse.diags(c) @ U).toarray() + S
+        rhs = M.T @ (w2 * y) - U.T @ (c * uy)
+        return N, rhs
     S1 = _penalty(knots, n_int, spacing, float(o["accel_psd"]))
     S = np.kron(S1, np.eye(3))
     # a-priori sigmas: ranges not known yet -> take 1000 m for both returns
     r_guess = np.full(n, 1000.0)
     s_lat = float(o["sigma_lateral"])
-    sig = s_lat * np.sqrt(2.0) * r_guess / beams.sep
+    sig = s_lat * np.sqrt(0.5 + 2.0 * r_guess ** 2 / L2)
     w_rob = np.ones(n)
     coef = np.zeros(3 * nb)
     scale = 1.0
     for it in range(int(o["iterations"])):
-        w = np.repeat(w_rob / sig ** 2, 2)
-        N = (M.T @ sparse.diags(w) @ M).toarray() + S
-        rhs = M.T @ (w * y)
+        N, rhs = _normal(w_rob / sig ** 2, s_lat)
         coef_new = np.linalg.solve(N, rhs)
         P = (B @ coef_new.reshape(nb, 3))
         # ranges from the current sensor estimate -> a-priori sigmas of the beams
-        rA = np.linalg.norm(P - A, axis=1)
-        rF = np.linalg.norm(P - (beams.first - centre), axis=1)
-        geom = np.sqrt(rA ** 2 + rF ** 2) / beams.sep
+        # error across the beam at the sensor, per axis and per unit s_lat: the midpoint's
+        # error plus the range times the direction's (2 s_lat^2 / L^2 per axis)
+        rM = np.linalg.norm(P - A, axis=1)
+        geom = np.sqrt(0.5 + 2.0 * rM ** 2 / L2)
         res = (M @ coef_new - y).reshape(n, 2)
         miss = np.linalg.norm(res, axis=1)
         # robust scale of the lateral return error: the median of a 2-D Rayleigh is 1.1774 sigma
@@ -267,9 +290,9 @@ def fit_line(beams: Beams, t_range=None, counts=None, **options) -> LineFit:
         coef = coef_new
         if done and it >= 2:
             break
-    inlier = w_rob > 0.5
+    inlier = w_rob > 0.01                     # Tukey: not rejected; Huber: z < 200 k
+    N, _ = _normal(w_rob / sig ** 2, s_lat)
     w = np.repeat(w_rob / sig ** 2, 2)
-    N = (M.T @ sparse.diags(w) @ M).toarray() + S
     res = (M @ coef - y)
     dof = max(2 * n - 3 * nb, 1)
     s0sq = float((w * res * res).sum()) / dof

@@ -54,13 +54,15 @@ def canopy_overrides(heights=(800.0, 1400.0), extent_m=(600.0, 800.0), n_trees: 
             "strips": strips}
 
 
-def footprint_scatter(mission, strip, sigma_m: float, rng=None):
+def beam_scatter(mission, strip, sigma_m: float, rng=None):
     """A copy of ``strip`` with every point moved by N(0, sigma_m^2) across its beam.
 
-    The simulator puts all returns of a pulse on the beam axis; a real footprint (tens of cm
-    wide) returns from anywhere inside it. This displaces each point in the plane normal to
-    the line from its laser origin (:func:`laser_positions`), so the rebuild sees beams whose
-    directions scatter like real ones (docs/trajectory-rebuild.md).
+    Processing software computes every return of a pulse along the same beam axis, so
+    returns are collinear up to the coordinate quantisation, the timing of the mirror encoder
+    and the interpolation of the trajectory; on the real Titan sample the fit leaves about
+    3 mm across the beam per return (docs/trajectory-rebuild.md), the simulator's LAZ only its
+    1 mm quantisation. This moves each point in the plane normal to the line from its laser
+    origin (:func:`laser_positions`) to test the rebuild with that real scatter.
     """
     rng = np.random.default_rng(0) if rng is None else rng
     t = strip.require_time()
