@@ -7,6 +7,7 @@ PDAL's arrays and :mod:`lidarcal`, where all the work happens:
 - :mod:`pdal_filters.reconstruct` -> ``reconstruct`` (Habib Eq. 13: apply a calibration)
 - :mod:`pdal_filters.intensity`   -> ``intensity``   (Habib Eq. 35-36: radiometric correction)
 - :mod:`pdal_filters.covariance`  -> ``covariance``  (NGA Eq. 3 linearised: per-point TPU)
+- :mod:`pdal_filters.trajectory`  -> ``trajectory``  (laser positions from multiple returns)
 
 Point a pipeline at them with ``"script": "<this folder>/calibrate.py"``; ``lidarcal
 pipeline stages`` prints this folder. See docs/pdal.md.
