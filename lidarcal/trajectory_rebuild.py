@@ -3,18 +3,20 @@
 The first and the last return of one laser pulse lie on one beam through the laser's
 firing point. Per flight line the sensor path ``P(t)`` is a cubic B-spline in time (knots
 every ``knot_spacing`` s) fitted by robust least squares to the beams: each pulse ``i`` with
-anchor ``A_i`` (its last return), unit direction ``u_i`` (last -> first return, towards the
-sensor) and time ``t_i`` contributes the two components of its perpendicular miss distance::
+anchor ``A_i`` (the midpoint of its two returns), unit direction ``u_i`` (last -> first
+return, towards the sensor), separation ``L_i`` and time ``t_i`` contributes the two
+components of its perpendicular miss distance::
 
     r_i = E_i^T (P(t_i) - A_i),     E_i = (3, 2) orthonormal basis of the plane normal to u_i
 
 which is *linear* in the spline coefficients (Karney & Kim's joint fit, as in PDAL's
-``filters.trajectory``; Gatziolis & McGaughey 2019 intersect pulse pairs instead). The
-weights follow the error of a beam whose two returns each lie ``sigma_lateral`` off the beam
-axis: ``sigma_i = sigma_lateral * sqrt(R_F^2 + R_A^2) / L_i`` (``R`` the ranges from the
-current sensor estimate, ``L_i`` the first-last separation), updated in an IRLS loop with
-Huber weights on the residuals normalised by their robust scale (MAD); Tukey's biweight
-(``robust="tukey"``) rejects outright.
+``filters.trajectory``; Gatziolis & McGaughey 2019 intersect pulse pairs instead). Returns
+``s`` off the beam axis (per axis; estimated from the data) give the miss a standard deviation
+``s * sqrt(1/2 + 2 R_i^2 / L_i^2)`` (``R_i`` the range from the current estimate), and a
+direction noise that biases the plain fit towards the ground; the normal equations are
+corrected for it (errors in variables, see ``_normal`` in :func:`fit_line`). IRLS: two Huber
+iterations (``huber_k``), then Tukey's biweight (``tukey_c``) on the normalised misses
+(``robust="huber"`` keeps Huber throughout).
 
 Where few beams constrain the path (gaps in the canopy, the line ends) the smoothing term
 ``integral |P''(t)|^2 dt / accel_psd`` (an integrated random walk of the acceleration with
@@ -145,6 +147,30 @@ def _basis(knots, t, nu: int = 0):
     return out
 
 
+def _basis_sparse(knots, t):
+    """Sparse CSR (len(t), n_basis) cubic B-spline basis at ``t`` (four non-zeros a row)."""
+    from scipy.interpolate import BSpline
+
+    tt = np.clip(np.asarray(t, float), knots[3], knots[-4])
+    return BSpline.design_matrix(tt, knots, 3).tocsr()
+
+
+def _four(B, n):
+    """Column indices and values (n, 4) of a basis matrix with four entries a row."""
+    B = B.tocsr()
+    B.sort_indices()
+    counts = np.diff(B.indptr)
+    if np.all(counts == 4):
+        return B.indices.reshape(n, 4), B.data.reshape(n, 4)
+    dense_idx = np.zeros((n, 4), np.int64)
+    dense_val = np.zeros((n, 4))
+    for i in range(n):                                   # not reached for a clamped cubic basis
+        a, b = B.indptr[i], B.indptr[i + 1]
+        dense_idx[i, :b - a] = B.indices[a:b]
+        dense_val[i, :b - a] = B.data[a:b]
+    return dense_idx, dense_val
+
+
 def _penalty(knots, n_int: int, spacing: float, accel_psd: float):
     """Normal-matrix block of ``integral |P''|^2 dt / accel_psd`` (3 Gauss points per interval,
     each interval weighted by at least the nominal knot spacing)."""
@@ -189,8 +215,7 @@ class LineFit:
     sigma_lateral: float = float("nan")
 
     def position(self, t) -> np.ndarray:
-        B = _basis(self.knots, t)
-        return B @ self.coef + self.centre
+        return _basis_sparse(self.knots, t) @ self.coef + self.centre
 
     def velocity(self, t) -> np.ndarray:
         return _basis(self.knots, t, 1) @ self.coef
@@ -222,23 +247,22 @@ def fit_line(beams: Beams, t_range=None, counts=None, **options) -> LineFit:
     # anchor at the midpoint of the two returns: its error is uncorrelated with the direction's
     A = 0.5 * (beams.last + beams.first) - centre
     e1, e2 = _plane_basis(beams.u)
-    B = _basis(knots, t)                                               # (N, nb)
-    # rows: for each pulse and each e: sum_k B_k (e . c_k) = e . A
+    B = _basis_sparse(knots, t)                                        # (N, nb), 4 per row
     n = beams.n
-    rows = np.repeat(np.arange(2 * n), 3 * nb)
-    E = np.stack([e1, e2], axis=1).reshape(2 * n, 3)                   # row 2i, 2i+1
-    Bb = np.repeat(B, 2, axis=0)                                       # (2n, nb)
-    vals = (Bb[:, :, None] * E[:, None, :]).reshape(-1)
-    cols = np.tile(np.arange(3 * nb), 2 * n)
-    keep = vals != 0
-    M = sparse.csr_matrix((vals[keep], (rows[keep], cols[keep])), shape=(2 * n, 3 * nb))
-    y = np.einsum("ij,ij->i", E, np.repeat(A, 2, axis=0))
+    kidx, bval = _four(B, n)                                           # (n, 4) each
+    # rows 2i, 2i+1: sum_k B_k(t_i) (e . c_k) = e . A_i, columns 3k + xyz
+    E = np.stack([e1, e2], axis=1)                                     # (n, 2, 3)
+    vals = bval[:, None, :, None] * E[:, :, None, :]                   # (n, 2, 4, 3)
+    cols = 3 * kidx[:, None, :, None] + np.arange(3)[None, None, None, :]
+    cols = np.broadcast_to(cols, vals.shape)
+    rows = np.broadcast_to(np.arange(2 * n).reshape(n, 2, 1, 1), vals.shape)
+    M = sparse.csr_matrix((vals.ravel(), (rows.ravel(), cols.ravel())), shape=(2 * n, 3 * nb))
+    y = np.einsum("nrc,nc->nr", E, A).ravel()
     # along-beam rows for the errors-in-variables correction (see _normal)
-    uvals = (B[:, :, None] * beams.u[:, None, :]).reshape(-1)
-    urows = np.repeat(np.arange(n), 3 * nb)
-    ucols = np.tile(np.arange(3 * nb), n)
-    ukeep = uvals != 0
-    U = sparse.csr_matrix((uvals[ukeep], (urows[ukeep], ucols[ukeep])), shape=(n, 3 * nb))
+    uvals = bval[:, :, None] * beams.u[:, None, :]                     # (n, 4, 3)
+    ucols = 3 * kidx[:, :, None] + np.arange(3)[None, None, :]
+    urows = np.broadcast_to(np.arange(n).reshape(n, 1, 1), uvals.shape)
+    U = sparse.csr_matrix((uvals.ravel(), (urows.ravel(), ucols.ravel())), shape=(n, 3 * nb))
     uy = np.einsum("ij,ij->i", beams.u, A)
     L2 = beams.sep ** 2
 
@@ -264,11 +288,10 @@ def fit_line(beams: Beams, t_range=None, counts=None, **options) -> LineFit:
     sig = s_lat * np.sqrt(0.5 + 2.0 * r_guess ** 2 / L2)
     w_rob = np.ones(n)
     coef = np.zeros(3 * nb)
-    scale = 1.0
     for it in range(int(o["iterations"])):
         N, rhs = _normal(w_rob / sig ** 2, s_lat)
         coef_new = np.linalg.solve(N, rhs)
-        P = (B @ coef_new.reshape(nb, 3))
+        P = B @ coef_new.reshape(nb, 3)
         # ranges from the current sensor estimate -> a-priori sigmas of the beams
         # error across the beam at the sensor, per axis and per unit s_lat: the midpoint's
         # error plus the range times the direction's (2 s_lat^2 / L^2 per axis)

@@ -8,7 +8,7 @@ per-line summary goes into the stage's metadata (``lidarcal_trajectory``).
 
 pdalargs: ``output`` (CSV path) required; ``knot_spacing`` (s, default 2), ``rate`` (s,
 default 0.1), ``min_separation`` (m, default 3), ``min_pulses`` (default 20), ``gap`` (s,
-default 5), ``robust`` (huber | tukey), ``accel_psd`` (m^2/s^3, default 0.05), ``attitude``
+default 5), ``robust`` (tukey, the default, or huber), ``accel_psd`` (m^2/s^3, default 0.05), ``attitude``
 (default true); ``time_system``, ``crs``.
 """
 try:

@@ -276,3 +276,32 @@ def test_pdal_stage_is_the_engine(real_data, tmp_path):
     assert json.loads(md["value"])["pulses_used"] == int(a[0, -1])
     with pytest.raises(StageError, match="pdalargs must give output"):
         call_stage(mod.trajectory, mod, ins, {}, srs)
+
+
+
+def test_qgis_algorithm_is_the_engine(real_data, tmp_path):
+    pytest.importorskip("qgis.core")
+    import qgis_harness
+    from qgis.core import QgsProcessingContext, QgsProcessingFeedback
+
+    qgis_harness.start_qgis()
+    from qgis_plugin.algorithms.trajectory import RebuildTrajectory
+
+    laz = real_data / "ncalm-titan" / "112-one-scan-cycle.laz"
+    alg = RebuildTrajectory().createInstance()
+    alg.initAlgorithm()
+    out = tmp_path / "q.csv"
+    res, ok = alg.run({"STRIPS": [str(laz)], "RATE": 0.01, "OUTPUT": str(out)}, QgsProcessingContext(),
+                      QgsProcessingFeedback())
+    assert ok, res
+    from lidarcal.io.las import read_las
+
+    ref = rebuild_trajectory([read_las(laz)], rate=0.01)
+    assert res["PULSES"] == ref.summary()["pulses_used"]
+    a = np.loadtxt(out, delimiter=",", comments="#", skiprows=3)
+    assert np.allclose(a[:, 1:4], ref.xyz, atol=1e-3)
+    # too few multiple returns: a Processing error with the engine's message, no file
+    bad = tmp_path / "bad.csv"
+    res, ok = alg.run({"STRIPS": [str(real_data / "leeward" / "points.las")], "OUTPUT": str(bad)},
+                      QgsProcessingContext(), QgsProcessingFeedback())
+    assert not ok and not bad.exists()

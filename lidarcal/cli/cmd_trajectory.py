@@ -29,8 +29,8 @@ def register(sub) -> None:
                    help="fewest usable multiple-return pulses per flight line (default 20)")
     p.add_argument("--gap", type=float, default=None, metavar="S",
                    help="a time gap longer than this splits a flight line (s, default 5)")
-    p.add_argument("--robust", choices=("huber", "tukey"), default=None, help="robust weight function "
-                                                                              "(default huber)")
+    p.add_argument("--robust", choices=("tukey", "huber"), default=None,
+                   help="robust weights: tukey (Huber start, then biweight; default) or huber")
     p.add_argument("--accel-psd", type=float, default=None, metavar="Q",
                    help="smoothing: acceleration power spectral density (m^2/s^3, default 0.05)")
     p.add_argument("--no-attitude", action="store_true", help="do not estimate heading and pitch")

@@ -11,7 +11,7 @@ OPTIONS = (("KNOT_SPACING", "Spline knot spacing (s)", "knot_spacing", 2.0, 0.05
            ("RATE", "Output epoch spacing (s)", "rate", 0.1, 0.001),
            ("MIN_SEPARATION", "Shortest first-to-last return distance (m)", "min_separation", 3.0, 0.01),
            ("GAP", "Time gap that splits a flight line (s)", "gap", 5.0, 0.01))
-ROBUST = ("huber", "tukey")
+ROBUST = ("tukey", "huber")          # the engine default first
 
 
 class RebuildTrajectory(LidarcalAlgorithm):
