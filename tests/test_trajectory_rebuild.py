@@ -13,7 +13,7 @@ import sys
 import numpy as np
 import pytest
 
-from lidarcal.errors import InputError
+from lidarcal.errors import InputError, TimeSpanError
 from lidarcal.trajectory_rebuild import Beams, fit_line, pulse_pairs, read_rebuild_metadata, rebuild_trajectory
 
 T0 = 3.0e8
@@ -305,3 +305,28 @@ def test_qgis_algorithm_is_the_engine(real_data, tmp_path):
     res, ok = alg.run({"STRIPS": [str(real_data / "leeward" / "points.las")], "OUTPUT": str(bad)},
                       QgsProcessingContext(), QgsProcessingFeedback())
     assert not ok and not bad.exists()
+
+
+def test_time_gap_splits_a_flight_line(real_data):
+    """One point source id, two passes 20 s apart: two lines, each fitted on its own."""
+    from lidarcal.io.las import Strip, read_las
+    from lidarcal.trajectory import read_trajectory
+
+    d = real_data / "ncalm-titan"
+    s = read_las(d / "112-one-scan-cycle.laz")
+    delivered = read_trajectory(d / "112-trajectory.txt", crs=s.crs)
+    shift = np.array([300.0, -200.0, 15.0])
+    dims = {k: np.concatenate([s.dims[k], s.dims[k]]) for k in ("return_number", "number_of_returns",
+                                                                 "point_source_id", "scan_angle")}
+    two = Strip(xyz=np.vstack([s.xyz, s.xyz + shift]), gps_time=np.concatenate([s.gps_time, s.gps_time + 20.0]),
+                dims=dims, crs=s.crs, name="two")
+    res = rebuild_trajectory([two], rate=0.01)
+    assert len(res.lines) == 2 and all(ln["point_source_id"] == 112 for ln in res.lines)
+    for k, fit in enumerate(res.fits):
+        t = fit.beams.time
+        err = fit.position(t) - (delivered.position(t - 20.0 * k) + k * shift)
+        assert _rms3(err) < 0.25
+    traj = res.to_trajectory()
+    assert traj.time.size == res.time.size and traj.heading is not None
+    with pytest.raises(TimeSpanError):      # the 20 s gap is no trajectory to interpolate across
+        traj.check_covers(np.array([res.time[0] + 10.0]))
