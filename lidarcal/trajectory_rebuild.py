@@ -428,16 +428,56 @@ class RebuiltTrajectory:
         return Path(path)
 
 
-def _line_groups(strip, gap):
-    t = strip.require_time()
-    psid = strip.dims.get("point_source_id") if hasattr(strip.dims, "get") else None
-    groups = []
-    ids = np.unique(psid) if psid is not None else [None]
-    for pid in ids:
-        idx = np.arange(strip.n) if pid is None else np.nonzero(psid == pid)[0]
-        for run in _split_lines(t[idx], gap):
-            groups.append((None if pid is None else int(pid), idx[run]))
-    return groups
+def _pool_lines(strips, gap: float):
+    """Flight lines over all inputs: [(name, point source id, (t0, t1), pulses, xyz, t, rn, sa)].
+
+    Points are pooled by point source id across files (tiles of one flight line, or channels
+    written to separate files, join), then split at time gaps longer than ``gap`` s. Only
+    points of pulses with two or more returns are kept (``number_of_returns`` when present);
+    the line's time span and pulse count come from all its points.
+    """
+    by_id = {}
+    for k, s in enumerate(strips):
+        t = s.require_time()
+        rn = s.dims.get("return_number")
+        if rn is None:
+            raise InputError(f"{s.name or 'the point cloud'} has no return numbers; the rebuild pairs "
+                             "the first and last returns of each pulse")
+        psid = s.dims.get("point_source_id")
+        psid = np.full(s.n, -1, np.int64) if psid is None else np.asarray(psid).astype(np.int64)
+        nr = s.dims.get("number_of_returns")
+        multi = np.ones(s.n, bool) if nr is None else np.asarray(nr) >= 2
+        sa = s.dims.get("scan_angle")
+        stem = (s.name or "points").split("#")[0]
+        for pid in np.unique(psid):
+            m = psid == pid
+            mm = m & multi
+            e = by_id.setdefault(int(pid), {"t_all": [], "xyz": [], "t": [], "rn": [], "sa": [], "names": []})
+            e["t_all"].append(t[m])
+            e["xyz"].append(s.xyz[mm])
+            e["t"].append(t[mm])
+            e["rn"].append(np.asarray(rn)[mm])
+            e["sa"].append(np.full(int(mm.sum()), np.nan) if sa is None else np.asarray(sa, float)[mm])
+            if stem not in e["names"]:
+                e["names"].append(stem)
+    lines = []
+    for pid, e in sorted(by_id.items()):
+        T = np.sort(np.concatenate(e["t_all"]))
+        cut = np.nonzero(np.diff(T) > gap)[0]
+        starts = np.concatenate([[0], cut + 1])
+        ends = np.concatenate([cut, [T.size - 1]])
+        xyz, t = np.concatenate(e["xyz"]), np.concatenate(e["t"])
+        rn, sa = np.concatenate(e["rn"]), np.concatenate(e["sa"])
+        base = "+".join(e["names"][:3]) + ("+..." if len(e["names"]) > 3 else "")
+        name = base + (f"#{pid}" if pid >= 0 else "")
+        for j, (i0, i1) in enumerate(zip(starts, ends)):
+            t0, t1 = float(T[i0]), float(T[i1])
+            seg = T[i0:i1 + 1]
+            pulses = int(1 + np.count_nonzero(np.diff(seg)))
+            sel = (t >= t0) & (t <= t1)
+            label = name + (f" part {j + 1}" if len(starts) > 1 else "")
+            lines.append((label, None if pid < 0 else pid, (t0, t1), pulses, xyz[sel], t[sel], rn[sel], sa[sel]))
+    return lines
 
 
 def rebuild_trajectory(strips, progress=None, **options) -> RebuiltTrajectory:
@@ -457,24 +497,18 @@ def rebuild_trajectory(strips, progress=None, **options) -> RebuiltTrajectory:
     if unknown:
         raise InputError(f"unknown trajectory rebuild option(s) {', '.join(unknown)}; known: "
                          f"{', '.join(sorted(DEFAULTS))}")
-    groups = []
-    for s in strips:
-        if s.dims.get("return_number") is None:
-            raise InputError(f"{s.name or 'the point cloud'} has no return numbers; the rebuild pairs "
-                             "the first and last returns of each pulse")
-        for pid, idx in _line_groups(s, float(o["gap"])):
-            groups.append((s, pid, idx))
+    groups = _pool_lines(strips, float(o["gap"]))
     if not groups:
         raise InputError("no points to rebuild a trajectory from")
     rate = float(o["rate"])
     fits, lines, parts = [], [], []
-    for k, (s, pid, idx) in enumerate(groups):
-        t = s.gps_time[idx]
-        sa = s.dims.get("scan_angle")
-        beams, counts = pulse_pairs(s.xyz[idx], t, s.dims["return_number"][idx],
-                                    scan_angle=None if sa is None else sa[idx],
-                                    min_separation=float(o["min_separation"]))
-        name = f"{s.name or 'points'}" + (f"#{pid}" if pid is not None else "")
+    for k, (name, pid, (tmin, tmax), n_pulses, xyz, tt, rn, sa) in enumerate(groups):
+        beams, counts = pulse_pairs(xyz, tt, rn, scan_angle=None if np.all(np.isnan(sa)) else sa,
+                                    min_separation=float(o["min_separation"])) if tt.size else \
+            (Beams(np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0)),
+             {"multiple": 0, "used": 0})
+        counts["pulses"] = n_pulses
+        t = np.array([tmin, tmax])
         if beams.n < int(o["min_pulses"]):
             raise InputError(f"{name} ({t.min():.2f}-{t.max():.2f} s): " + _too_few(beams.n, counts, o))
         # integer epoch numbers: np.arange on 3e8 s values drifts by microseconds
@@ -510,6 +544,12 @@ def rebuild_trajectory(strips, progress=None, **options) -> RebuiltTrajectory:
             hu = np.unwrap(h[ok])
             filled.append((np.interp(ep, ep[ok], hu), np.interp(ep, ep[ok], p[ok])))
     order = np.argsort([p[0][0] for p in parts])
+    for a, b in zip(order[:-1], order[1:]):
+        if parts[b][0][0] < parts[a][0][-1] - 1e-6:
+            raise InputError(f"flight lines {lines[a]['name']} and {lines[b]['name']} overlap in time "
+                             f"({parts[b][0][0]:.1f}-{parts[a][0][-1]:.1f} s): one trajectory cannot hold both; "
+                             "give them the same point source id if they are one line, or rebuild them "
+                             "separately")
     cat = lambda j: np.concatenate([parts[i][j] for i in order])  # noqa: E731
     time = cat(0)
     keep = np.concatenate([[True], np.diff(time) > 1e-9])

@@ -330,3 +330,20 @@ def test_time_gap_splits_a_flight_line(real_data):
     assert traj.time.size == res.time.size and traj.heading is not None
     with pytest.raises(TimeSpanError):      # the 20 s gap is no trajectory to interpolate across
         traj.check_covers(np.array([res.time[0] + 10.0]))
+
+
+def test_tiles_of_one_line_join_and_overlapping_lines_are_refused(real_data):
+    """A flight line cut into two tiles (same point source id, same times) is one line; two
+    point source ids at the same time cannot share one trajectory."""
+    from lidarcal.io.las import read_las
+
+    s = read_las(real_data / "ncalm-titan" / "112-one-scan-cycle.laz")
+    whole = rebuild_trajectory([s], rate=0.01)
+    west = s.xyz[:, 0] < np.median(s.xyz[:, 0])
+    tiles = rebuild_trajectory([s.subset(west), s.subset(~west)], rate=0.01)
+    assert len(tiles.lines) == 1 and tiles.lines[0]["pulses_used"] >= whole.lines[0]["pulses_used"] - 5
+    assert np.allclose(tiles.xyz, whole.xyz, atol=0.05)
+    other = s.subset(np.arange(s.n))
+    other.dims["point_source_id"] = np.full(s.n, 113, np.uint16)
+    with pytest.raises(InputError, match="overlap in time"):
+        rebuild_trajectory([s, other])
