@@ -437,7 +437,7 @@ def _pool_lines(strips, gap: float):
     the line's time span and pulse count come from all its points.
     """
     by_id = {}
-    for k, s in enumerate(strips):
+    for s in strips:
         t = s.require_time()
         rn = s.dims.get("return_number")
         if rn is None:
