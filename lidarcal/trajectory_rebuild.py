@@ -403,6 +403,18 @@ class RebuiltTrajectory:
                                                       "sigma_lateral", "accel_psd", "robust")},
         }
 
+    def compare(self, trajectory) -> List[dict]:
+        """Per line: 3-D RMS and mean difference (m) of the rebuilt positions from another
+        trajectory (e.g. the delivered one) at the times of the pulses used."""
+        out = []
+        for fit, ln in zip(self.fits, self.lines):
+            t = fit.beams.time[fit.inlier]
+            d = fit.position(t) - trajectory.position(t)
+            out.append({"name": ln["name"], "pulses": int(t.size),
+                        "rms_3d_m": float(np.sqrt(np.mean(np.sum(d * d, axis=1)))),
+                        "mean_m": [float(v) for v in d.mean(axis=0)]})
+        return out
+
     def to_trajectory(self):
         """A :class:`lidarcal.trajectory.Trajectory` (positions, heading/pitch when rebuilt)."""
         from .trajectory import Trajectory, detect_time_system

@@ -347,3 +347,20 @@ def test_tiles_of_one_line_join_and_overlapping_lines_are_refused(real_data):
     other.dims["point_source_id"] = np.full(s.n, 113, np.uint16)
     with pytest.raises(InputError, match="overlap in time"):
         rebuild_trajectory([s, other])
+
+
+def test_cli_compare_prints_the_difference_from_the_delivered_trajectory(real_data, tmp_path, capsys):
+    from lidarcal.cli import main
+
+    d = real_data / "ncalm-titan"
+    out = tmp_path / "r.csv"
+    assert main(["trajectory", str(d / "112-one-scan-cycle.laz"), "--out", str(out), "--rate", "0.01",
+                 "--compare", str(d / "112-trajectory.txt"), "--no-progress"]) == 0
+    text = capsys.readouterr().out
+    rms = float(text.split("3-D RMS ")[1].split(" m")[0])
+    assert 0.05 < rms < 0.25 and out.exists()
+    # a missing --compare file: exit 2, nothing written
+    out2 = tmp_path / "r2.csv"
+    assert main(["trajectory", str(d / "112-one-scan-cycle.laz"), "--out", str(out2),
+                 "--compare", str(tmp_path / "none.txt"), "--no-progress"]) == 2
+    assert not out2.exists()

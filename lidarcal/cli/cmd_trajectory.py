@@ -34,6 +34,8 @@ def register(sub) -> None:
     p.add_argument("--accel-psd", type=float, default=None, metavar="Q",
                    help="smoothing: acceleration power spectral density (m^2/s^3, default 0.05)")
     p.add_argument("--no-attitude", action="store_true", help="do not estimate heading and pitch")
+    p.add_argument("--compare", metavar="TRAJ", help="also print the difference from this trajectory "
+                                                     "(e.g. the delivered one) at the pulse times")
     p.set_defaults(func=run_trajectory)
 
 
@@ -61,6 +63,11 @@ def run_trajectory(args) -> int:
     for k in ("knot_spacing", "rate", "min_separation", "gap", "accel_psd"):
         if k in opts and not opts[k] > 0:
             raise InputError(f"--{k.replace('_', '-')} must be positive, got {opts[k]}")
+    ref = None
+    if args.compare:                     # read first: a bad --compare file leaves no output
+        from ..trajectory import read_trajectory
+
+        ref = read_trajectory(args.compare, crs=args.crs or strips[0].crs, time_system=strips[0].time_system)
     prog = None if args.no_progress else progress_bar("trajectory")
     res = rebuild_trajectory(strips, progress=prog, **opts)
     res.save(args.out)
@@ -68,6 +75,11 @@ def run_trajectory(args) -> int:
     for ln in res.lines:
         print(f"{ln['name'][:28]:28s} {ln['pulses']:8d} {ln['multiple_return_pulses']:7d} {ln['pulses_used']:7d} "
               f"{ln['beam_miss_rms_m']:9.3f} {ln['sigma_3d_median_m']:8.3f}")
+    if ref is not None:
+        for c in res.compare(ref):
+            dx, dy, dz = c["mean_m"]
+            print(f"{c['name'][:28]:28s} vs {Path(args.compare).name}: 3-D RMS {c['rms_3d_m']:.3f} m, mean "
+                  f"({dx:+.3f}, {dy:+.3f}, {dz:+.3f}) m over {c['pulses']} pulses")
     print(f"wrote {args.out}: {res.time.size} epochs"
           + (", heading and pitch of the scan plane" if res.heading is not None else ""))
     return 0
