@@ -1,21 +1,46 @@
-"""Python packages the lidarcal engine needs, and the exact command that installs a missing one.
+"""Python packages the lidarcal engine needs, where the plugin installs the missing ones, and how.
 
 The plugin itself loads with nothing but QGIS: every algorithm imports the engine lazily,
 inside ``processAlgorithm``, after :func:`require` has checked that its packages are present.
-A missing package therefore turns into a ``QgsProcessingException`` whose message is the
-install command, never into a plugin that fails to load.
+A missing package therefore turns into a ``QgsProcessingException`` whose message names the
+action that installs it, never into a plugin that fails to load.
+
+Decision (docs/qgis.md, "Dependencies"): the only packages the plugin ever installs are the
+pure-LAS ones QGIS does not ship, :data:`PINS` (laspy and its LAZ backend lazrs), with the
+Python that QGIS runs::
+
+    <python> -m pip install --no-deps --only-binary=:all: --target <profile>/python/lidarcal-packages PINS
+
+into a folder of the QGIS profile that :func:`add_packages_dir` puts on ``sys.path`` when the
+plugin loads. ``--no-deps`` keeps pip from touching numpy; ``--target`` needs no write access to
+the system and is not refused by PEP 668 ("externally-managed-environment", Debian 12,
+Ubuntu 23.04+). numpy, scipy, GDAL and pyproj belong to QGIS (OSGeo4W, the macOS bundle,
+Debian packages): the plugin never installs or upgrades them (:data:`NEVER_INSTALL`).
 """
+import importlib
 import importlib.util
 import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
 
-#: import name -> pip requirement
-PACKAGES = {
-    "numpy": "numpy",
-    "scipy": "scipy",
-    "pyproj": "pyproj",
-    "laspy": "laspy[lazrs]>=2",
-    "lazrs": "laspy[lazrs]>=2",
-    "matplotlib": "matplotlib",
+#: Pinned versions known to work together and with numpy 1.21 - 2.x: laspy 2.5.4 is pure Python
+#: (Python >= 3.8), lazrs 0.6.2 has binary wheels for CPython 3.8 - 3.13 on Windows (win_amd64),
+#: macOS (x86_64, arm64) and Linux (manylinux2014). Checked: docs/qgis.md, "Dependencies".
+PINS = ("laspy==2.5.4", "lazrs==0.6.2")
+#: import names the installer provides
+INSTALLABLE = ("laspy", "lazrs")
+#: never installed, upgraded or shadowed by the plugin (they come with QGIS)
+NEVER_INSTALL = ("numpy", "scipy", "osgeo", "gdal", "pyproj")
+#: folder of the QGIS profile (``<profile>/python/<name>``) holding the installed packages
+PACKAGES_FOLDER = "lidarcal-packages"
+
+#: import name -> how it is obtained when missing (QGIS packages are named, never pip-installed)
+SYSTEM_HINT = {
+    "numpy": "numpy", "scipy": "scipy", "pyproj": "pyproj", "matplotlib": "matplotlib",
+    "osgeo": "GDAL",
 }
 
 #: what each part of the engine needs (decision: the whole engine needs numpy; LAS readers
@@ -27,6 +52,44 @@ NEEDS = {
 }
 
 
+class DependencyError(RuntimeError):
+    """The installer could not run or failed; the message says why and what to do."""
+
+
+# -- where ------------------------------------------------------------------------------------
+def profile_python_dir():
+    """``<QGIS profile>/python`` of the running QGIS (``~/.qgis-lidarcal/python`` outside QGIS)."""
+    try:
+        from qgis.core import QgsApplication
+        base = QgsApplication.qgisSettingsDirPath()
+    except Exception:  # pragma: no cover - outside QGIS
+        base = ""
+    if not base:
+        base = os.path.join(os.path.expanduser("~"), ".qgis-lidarcal")
+    return os.path.join(os.path.normpath(base), "python")
+
+
+def packages_dir():
+    """The folder the installer writes to: ``<profile>/python/lidarcal-packages``."""
+    return os.path.join(profile_python_dir(), PACKAGES_FOLDER)
+
+
+def add_packages_dir(folder=None):
+    """Put the installer's folder first on ``sys.path`` (once); returns it, or None if absent.
+
+    Called when the plugin loads, before anything imports laspy. It holds laspy and lazrs only
+    (``--no-deps``), so nothing QGIS ships (numpy, scipy, GDAL, pyproj) can be shadowed.
+    """
+    folder = folder or packages_dir()
+    if not os.path.isdir(folder):
+        return None
+    if folder not in sys.path:
+        sys.path.insert(0, folder)
+        importlib.invalidate_caches()
+    return folder
+
+
+# -- what is missing --------------------------------------------------------------------------
 def missing(names):
     """Import names from ``names`` that cannot be found (without importing them)."""
     out = []
@@ -40,38 +103,248 @@ def missing(names):
     return out
 
 
-def install_command(names):
-    """The exact shell command that installs the pip requirements for import names ``names``.
-
-    On Windows (OSGeo4W / standalone installer) the command is for the *OSGeo4W Shell*; on
-    macOS and Linux it uses the interpreter QGIS runs (``sys.executable`` is the QGIS binary
-    inside QGIS, so the command names ``python3`` explicitly).
-    """
-    reqs = []
-    for name in names:
-        req = PACKAGES.get(name, name)
-        if req not in reqs:
-            reqs.append(req)
-    quoted = " ".join('"%s"' % r for r in reqs)
+def platform_python_hint():
+    """How to name the QGIS Python in a terminal, per platform (for messages)."""
     if os.name == "nt":
-        return "python -m pip install --user %s   (run in the OSGeo4W Shell)" % quoted
-    return "python3 -m pip install --user %s" % quoted
+        return "python"  # in the OSGeo4W Shell, the QGIS Python is `python`
+    if sys.platform == "darwin":
+        return "/Applications/QGIS.app/Contents/MacOS/bin/python3"
+    return "/usr/bin/python3"
+
+
+def install_command(target=None, python=None):
+    """The shell command that installs :data:`PINS` as the plugin's installer does.
+
+    Windows: to type in the *OSGeo4W Shell* (Start menu, QGIS folder); macOS: in Terminal with
+    the Python inside the QGIS bundle; Debian/Ubuntu: in a terminal with the system Python that
+    QGIS embeds. ``--target`` makes it work where PEP 668 refuses ``pip install --user``.
+    """
+    target = target or packages_dir()
+    python = python or platform_python_hint()
+    return '%s -m pip install --no-deps --only-binary=:all: --target "%s" %s' % (
+        python, target, " ".join(PINS))
 
 
 def missing_message(names):
-    """Sentence naming the missing packages and the install command; '' when nothing is missing."""
+    """Sentence naming the missing packages and how to get them; '' when nothing is missing."""
     if not names:
         return ""
-    return ("the Python package%s %s %s not installed for the Python that QGIS uses; install with: %s "
-            "and restart QGIS" % ("s" if len(names) > 1 else "", ", ".join(names),
-                                  "are" if len(names) > 1 else "is", install_command(names)))
+    ours = [n for n in names if n in INSTALLABLE]
+    system = [n for n in names if n not in INSTALLABLE]
+    plural = len(names) > 1
+    parts = ["the Python package%s %s %s not installed for the Python that QGIS uses" % (
+        "s" if plural else "", ", ".join(names), "are" if plural else "is")]
+    if ours:
+        parts.append("install %s with the lidarcal dialog's 'Install missing packages' button or the "
+                     "Processing algorithm lidarcal > Setup > Install missing packages, or in a terminal%s: %s"
+                     % (" and ".join(ours), " (the OSGeo4W Shell on Windows)" if os.name == "nt" else "",
+                        install_command()))
+    if system:
+        hint = ", ".join(SYSTEM_HINT.get(n, n) for n in system)
+        parts.append("%s come%s with QGIS and the plugin never installs %s: on Debian/Ubuntu "
+                     "`sudo apt install %s`, on Windows the OSGeo4W installer (Advanced install), on macOS "
+                     "reinstall the official QGIS bundle" % (
+                         hint, "" if len(system) > 1 else "s", "them" if len(system) > 1 else "it",
+                         " ".join("python3-" + SYSTEM_HINT.get(n, n).lower() for n in system)))
+    return "; ".join(parts) + "; then restart QGIS"
 
 
 def require(part="core", extra=()):
     """Raise ``ImportError`` with :func:`missing_message` when a package of ``part`` is absent."""
+    add_packages_dir()
     names = missing(tuple(NEEDS.get(part, ())) + tuple(extra))
     if names:
         raise ImportError(missing_message(names))
+
+
+# -- the QGIS interpreter ---------------------------------------------------------------------
+def _candidates():
+    """Interpreters that may be the one QGIS embeds (``sys.executable`` is often QGIS itself)."""
+    ver = "%d.%d" % sys.version_info[:2]
+    exe = sys.executable or ""
+    out = []
+    if os.path.basename(exe).lower().startswith("python"):
+        out.append(exe)
+    if os.name == "nt":  # OSGeo4W / standalone: <root>\apps\Python3x\python.exe (sys.prefix)
+        for base in (sys.prefix, sys.exec_prefix, getattr(sys, "base_prefix", sys.prefix)):
+            out += [os.path.join(base, "python3.exe"), os.path.join(base, "python.exe")]
+    elif sys.platform == "darwin":  # QGIS.app/Contents/MacOS/QGIS -> QGIS.app/Contents/MacOS/bin/python3
+        here = os.path.dirname(exe)
+        out += [os.path.join(here, "bin", "python3"), os.path.join(here, "bin", "python" + ver),
+                os.path.join(sys.prefix, "bin", "python3"), os.path.join(sys.prefix, "bin", "python" + ver)]
+    else:
+        for base in (sys.prefix, sys.exec_prefix, "/usr"):
+            out += [os.path.join(base, "bin", "python" + ver), os.path.join(base, "bin", "python3")]
+    seen, uniq = set(), []
+    for c in out:
+        if c and c not in seen and os.path.isfile(c):
+            seen.add(c)
+            uniq.append(c)
+    return uniq
+
+
+def _env():
+    env = dict(os.environ, PIP_NO_INPUT="1", PIP_DISABLE_PIP_VERSION_CHECK="1", PYTHONNOUSERSITE="1")
+    env.pop("PYTHONPATH", None)  # QGIS's own python folders are not needed by pip
+    return env
+
+
+def find_python():
+    """Path of the Python interpreter QGIS runs (same version as ``sys.version``), or raise.
+
+    On Linux it is /usr/bin/python3.X (the embedded libpython's), on Windows OSGeo4W's
+    python.exe under ``sys.prefix``, on macOS the bundle's ``bin/python3``.
+    """
+    for cand in _candidates():
+        try:
+            out = subprocess.run([cand, "-c", "import sys; print(sys.version)"], capture_output=True,
+                                 text=True, timeout=60, env=_env(), **_no_window())
+        except (OSError, subprocess.SubprocessError):
+            continue
+        if out.returncode == 0 and out.stdout.strip().split()[:1] == sys.version.split()[:1]:
+            return cand
+    raise DependencyError(
+        "could not find the Python %s interpreter that QGIS runs (looked for %s); install laspy and lazrs "
+        "by hand in a terminal: %s" % (sys.version.split()[0], ", ".join(_candidates()) or "python3",
+                                       install_command()))
+
+
+def _no_window():
+    if os.name == "nt":  # no console window flashing up on Windows
+        return {"creationflags": getattr(subprocess, "CREATE_NO_WINDOW", 0)}
+    return {}
+
+
+# -- the installer ----------------------------------------------------------------------------
+NETWORK_SIGNS = ("NewConnectionError", "Temporary failure in name resolution", "Name or service not known",
+                 "Network is unreachable", "Connection refused", "timed out", "ProxyError", "SSLError",
+                 "No matching distribution found", "Could not find a version")
+
+
+def explain_pip_failure(rc, text, target):
+    """One sentence for a failed pip run: no pip, no network, or pip's own last line."""
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
+    if "No module named pip" in text:
+        return ("the Python that QGIS runs has no pip; install it (Debian/Ubuntu: `sudo apt install python3-pip`; "
+                "Windows: OSGeo4W installer, package python3-pip; macOS: it comes with the QGIS bundle) and "
+                "click 'Install missing packages' again")
+    if any(s in text for s in NETWORK_SIGNS):
+        return ("pip could not download %s (no network, or a proxy that pip does not know: set HTTPS_PROXY); "
+                "on a machine without internet download the two wheels (`pip download --no-deps %s`), "
+                "copy them here and give their folder as 'Folder of downloaded wheels'" % (
+                    " and ".join(PINS), " ".join(PINS)))
+    last = next((ln for ln in reversed(lines) if ln.upper().startswith("ERROR")), lines[-1] if lines else "")
+    return "pip failed (exit %s) installing into %s: %s" % (rc, target, last)
+
+
+def install(progress=None, cancel=None, log=None, find_links=None, python=None, target=None, timeout=600):
+    """Install :data:`PINS` into :func:`packages_dir` with the QGIS Python's pip; returns a dict.
+
+    ``progress(fraction, message)``, ``cancel()`` -> True to stop, ``log(line)`` per pip line.
+    pip writes into a temporary folder beside the target that replaces it only when the
+    install and an import check succeeded; a failure or cancel leaves the old folder as it was.
+    Raises :class:`DependencyError` with what was wrong and what to do.
+    """
+    def say(f, msg):
+        if progress is not None:
+            progress(f, msg)
+
+    target = os.path.abspath(target or packages_dir())
+    parent = os.path.dirname(target)
+    os.makedirs(parent, exist_ok=True)
+    say(0.02, "looking for the Python that QGIS runs")
+    python = python or find_python()
+    say(0.05, "using %s" % python)
+    tmp = tempfile.mkdtemp(prefix="." + os.path.basename(target) + ".", suffix=".part", dir=parent)
+    cmd = [python, "-m", "pip", "install", "--no-deps", "--only-binary=:all:", "--no-input",
+           "--disable-pip-version-check", "--no-warn-script-location", "--progress-bar", "off",
+           "--target", tmp] + list(PINS)
+    if find_links:
+        cmd += ["--find-links", str(find_links)]
+    text = []
+    try:
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                                env=_env(), **_no_window())
+        start, done = time.time(), 0.05
+        for line in proc.stdout:
+            text.append(line)
+            if log is not None:
+                log(line.rstrip())
+            if line.startswith(("Collecting", "Downloading", "Processing", "Installing", "Successfully")):
+                done = min(done + 0.15, 0.85)
+                say(done, line.strip()[:120])
+            if (cancel is not None and cancel()) or time.time() - start > timeout:
+                proc.kill()
+                proc.wait()
+                raise DependencyError("installation %s; nothing was changed" % (
+                    "cancelled by the user" if cancel is not None and cancel() else
+                    "stopped after %d s" % timeout))
+        rc = proc.wait()
+        if rc != 0:
+            raise DependencyError(explain_pip_failure(rc, "".join(text), target))
+        got = sorted(os.listdir(tmp))
+        bad = [n for n in got if n.split("-")[0].split(".")[0].lower() in NEVER_INSTALL]
+        if bad:  # --no-deps makes this impossible; keep the promise checked anyway
+            raise DependencyError("pip put %s into %s; refusing to install packages that QGIS provides"
+                                  % (", ".join(bad), target))
+        say(0.9, "checking that laspy, lazrs, numpy, scipy and GDAL import")
+        versions = check_imports(python, tmp)
+        _replace(tmp, target)
+        tmp = None
+    except OSError as exc:
+        raise DependencyError("could not run %s: %s; install by hand in a terminal: %s" % (
+            python, exc, install_command(target)))
+    finally:
+        if tmp and os.path.isdir(tmp):
+            shutil.rmtree(tmp, ignore_errors=True)
+    add_packages_dir(target)
+    for name in INSTALLABLE:  # a failed earlier import may be cached as absent
+        sys.modules.pop(name, None)
+    say(1.0, "installed %s into %s" % (", ".join(PINS), target))
+    return {"target": target, "python": python, "pins": list(PINS), "versions": versions, "log": "".join(text)}
+
+
+CHECK = ("import sys; sys.path.insert(0, sys.argv[1]); import json, numpy, scipy, scipy.spatial, laspy, lazrs; "
+         "r = {'numpy': numpy.__version__, 'scipy': scipy.__version__, 'laspy': laspy.__version__, "
+         "'laspy_file': laspy.__file__, 'numpy_file': numpy.__file__}\n"
+         "try:\n from osgeo import gdal; r['gdal'] = gdal.__version__\nexcept ImportError: r['gdal'] = None\n"
+         "try:\n import pyproj; r['pyproj'] = pyproj.__version__\nexcept ImportError: r['pyproj'] = None\n"
+         "print('LIDARCAL ' + json.dumps(r))")
+
+
+def check_imports(python, folder):
+    """Versions of numpy/scipy/laspy/GDAL/pyproj imported by ``python`` with ``folder`` first on the path."""
+    import json
+    out = subprocess.run([python, "-c", CHECK, folder], capture_output=True, text=True, timeout=120,
+                         env=_env(), **_no_window())
+    line = [ln for ln in out.stdout.splitlines() if ln.startswith("LIDARCAL ")]
+    if out.returncode != 0 or not line:
+        tail = (out.stderr.strip().splitlines() or ["no output"])[-1]
+        raise DependencyError("the installed packages do not import (%s); nothing was changed; report this "
+                              "with your QGIS version" % tail)
+    res = json.loads(line[-1][len("LIDARCAL "):])
+    if os.path.abspath(res["numpy_file"]).startswith(os.path.abspath(folder)):
+        raise DependencyError("numpy would be taken from %s; nothing was changed" % folder)
+    return res
+
+
+def _replace(new, target):
+    """Swap ``new`` in as ``target`` (the old folder is removed only after the swap)."""
+    old = None
+    try:
+        if os.path.exists(target):
+            old = tempfile.mkdtemp(prefix="." + os.path.basename(target) + ".", suffix=".old",
+                                   dir=os.path.dirname(target))
+            os.rmdir(old)
+            os.replace(target, old)
+        os.replace(new, target)
+    except OSError as exc:  # Windows: a loaded lazrs .pyd locks the old folder
+        if old and os.path.isdir(old) and not os.path.exists(target):
+            os.replace(old, target)
+        raise DependencyError("could not replace %s (%s): restart QGIS and install again before running "
+                              "a lidarcal algorithm" % (target, exc))
+    if old:
+        shutil.rmtree(old, ignore_errors=True)
 
 
 class LazyModule:

@@ -119,6 +119,19 @@ class WorkflowDialog(QDialog):
         srow.addWidget(self.sim_preset)
         srow.addWidget(sim)
         form.addRow("Demo data", srow)
+        # the packages QGIS does not ship (laspy, lazrs): status and the one-click installer
+        self.deps_status = QLabel()
+        self.deps_status.setWordWrap(True)
+        self.install_btn = QPushButton("Install missing packages")
+        self.install_btn.setToolTip("Installs the pinned laspy and lazrs with the Python that QGIS runs into "
+                                    "this QGIS profile (pip --no-deps --target); numpy, scipy, GDAL and pyproj "
+                                    "are never touched")
+        self.install_btn.clicked.connect(self.run_install)
+        drow = QHBoxLayout()
+        drow.addWidget(self.deps_status, 1)
+        drow.addWidget(self.install_btn)
+        form.addRow("Packages", drow)
+        self.refresh_deps()
         lay.addLayout(form)
         lay.addStretch(1)
         return page
@@ -353,6 +366,27 @@ class WorkflowDialog(QDialog):
         self.say("cancelling…")
 
     # -- steps ---------------------------------------------------------------------------------
+    def refresh_deps(self):
+        """Show which engine packages are missing; the install button is enabled when laspy/lazrs are."""
+        from . import deps
+        deps.add_packages_dir()
+        names = deps.missing(deps.NEEDS["core"])
+        ours = [n for n in names if n in deps.INSTALLABLE]
+        if not names:
+            self.deps_status.setText("all packages found (laspy, lazrs, numpy, scipy, pyproj)")
+        else:
+            self.deps_status.setText("missing: %s%s" % (", ".join(names), "" if not ours else
+                                                        " - click 'Install missing packages'"))
+        self.install_btn.setEnabled(bool(ours))
+        return names
+
+    def run_install(self):
+        """Run the installer algorithm (background task: progress bar, Cancel, messages in the log)."""
+        def done(res):
+            self.say("installed %s into %s" % (res.get("INSTALLED", ""), res.get("TARGET", "")))
+            self.refresh_deps()
+        return self.run_alg("lidarcal:install_dependencies", {}, done)
+
     def run_simulate(self):
         def done(res):
             self.set_strips(res["STRIPS"])

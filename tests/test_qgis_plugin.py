@@ -23,7 +23,7 @@ import qgis_harness  # noqa: E402
 SHOTS = REPO / "docs" / "screenshots" if os.environ.get("LIDARCAL_UPDATE_SCREENSHOTS") else REPO / "tests" / ".screenshots"
 SHOTS.mkdir(parents=True, exist_ok=True)
 EXPECTED = {"simulate", "calibrate", "apply", "quality", "correct_intensity", "tpu", "dsm", "intensity",
-            "classify", "accuracy"}
+            "classify", "accuracy", "install_dependencies"}
 
 
 @pytest.fixture(scope="session")
@@ -178,16 +178,78 @@ def test_menu_action_opens_the_workflow_dialog(plugin):
     assert plug.dialog.pages.count() == 6
 
 
-def test_missing_package_gives_the_install_command(plugin, monkeypatch, tmp_path):
+def test_missing_package_names_the_installer_and_a_command(plugin, monkeypatch, tmp_path):
     from qgis.core import QgsProcessingException
     from qgis_plugin import deps
     msg = deps.missing_message(["laspy", "lazrs"])
-    assert 'python3 -m pip install --user "laspy[lazrs]>=2"' in msg
-    assert msg.count("laspy[lazrs]") == 1  # laspy and lazrs share one requirement
+    assert "'Install missing packages'" in msg and "lidarcal > Setup > Install missing packages" in msg
+    cmd = '/usr/bin/python3 -m pip install --no-deps --only-binary=:all: --target "%s" laspy==2.5.4 lazrs==0.6.2' % (
+        deps.packages_dir())
+    assert cmd in msg and "--user" not in msg
+    assert deps.packages_dir().endswith(os.path.join("python", "lidarcal-packages"))
+    # QGIS's own packages are named, never pip-installed
+    msg = deps.missing_message(["numpy", "laspy"])
+    assert "sudo apt install python3-numpy" in msg and "never installs it" in msg
+    assert "pip install" in msg and "numpy==" not in msg
     real = deps.missing
     monkeypatch.setattr(deps, "missing", lambda names: ["laspy"] if "laspy" in names else real(names))
-    with pytest.raises(QgsProcessingException, match=r'pip install --user "laspy\[lazrs\]>=2"'):
+    with pytest.raises(QgsProcessingException, match=r"Install missing packages.*--no-deps"):
         run("dsm", {"STRIPS": [str(tmp_path / "x.laz")], "OUTPUT": str(tmp_path / "d.tif")})
+
+
+def test_install_command_per_platform(monkeypatch):
+    """Windows: `python` in the OSGeo4W Shell; macOS: the bundle's python3; Linux: /usr/bin/python3."""
+    from qgis_plugin import deps
+    monkeypatch.setattr(deps.sys, "platform", "darwin")
+    assert deps.install_command("T").startswith("/Applications/QGIS.app/Contents/MacOS/bin/python3 -m pip install "
+                                                "--no-deps --only-binary=:all: --target \"T\" laspy==")
+    monkeypatch.setattr(deps.os, "name", "nt")
+    assert deps.install_command("T").startswith("python -m pip install --no-deps")
+    assert "OSGeo4W Shell" in deps.missing_message(["lazrs"])
+
+
+def test_real_python_is_found_and_pip_failures_are_explained(tmp_path):
+    from qgis_plugin import deps
+    py = deps.find_python()
+    out = subprocess.run([py, "-c", "import sys; print(sys.version)"], capture_output=True, text=True)
+    assert out.stdout.strip() == sys.version  # the interpreter QGIS embeds, same build
+    assert "no pip" in deps.explain_pip_failure(1, "/usr/bin/python3: No module named pip", "T")
+    net = deps.explain_pip_failure(1, "ERROR: Could not find a version that satisfies the requirement laspy==2.5.4\n"
+                                      "ERROR: No matching distribution found for laspy==2.5.4", "T")
+    assert "no network" in net and "Folder of downloaded wheels" in net
+    # no network, no cache: pip fails, the message says so and the old folder stays as it was
+    target = tmp_path / "python" / "lidarcal-packages"
+    target.mkdir(parents=True)
+    (target / "keep.txt").write_text("old")
+    env = {"PIP_INDEX_URL": "http://127.0.0.1:9/simple", "PIP_RETRIES": "0", "PIP_TIMEOUT": "2",
+           "PIP_NO_CACHE_DIR": "1"}
+    saved = {k: os.environ.get(k) for k in env}
+    os.environ.update(env)
+    try:
+        with pytest.raises(deps.DependencyError, match="no network"):
+            deps.install(target=str(target), python=py, timeout=120)
+    finally:
+        for k, v in saved.items():
+            os.environ.pop(k, None) if v is None else os.environ.__setitem__(k, v)
+    assert sorted(os.listdir(target.parent)) == ["lidarcal-packages"] and (target / "keep.txt").read_text() == "old"
+
+
+def test_warnings_use_push_warning_not_report_error():
+    from qgis.core import QgsProcessingFeedback
+    from qgis_plugin.algorithms import base
+    seen = []
+
+    class FB(QgsProcessingFeedback):
+        def pushWarning(self, m):  # noqa: N802
+            seen.append(("warning", m))
+
+        def reportError(self, m, fatalError=False):  # noqa: N802
+            seen.append(("error", m))
+
+    base.warn(FB(), "dY/dw correlated")
+    assert seen == [("warning", "dY/dw correlated")]
+    src = "".join(p.read_text() for p in (REPO / "qgis_plugin" / "algorithms").glob("*.py"))
+    assert "reportError(" not in src
 
 
 # -- synthetic data (known answers, no simulator needed) ------------------------------------------
@@ -758,12 +820,12 @@ def test_plugin_loads_without_its_packages_and_says_how_to_install_them(plugin_z
     res = _check(profile, tmp_path, "--block", "laspy,lazrs")
     assert res["loaded"] and res["started"] and len(res["algorithms"]) == len(EXPECTED)
     assert res["simulate"] is None
-    assert 'python3 -m pip install --user "laspy[lazrs]>=2"' in res["error"]
+    assert "Install missing packages" in res["error"] and "pip install --no-deps" in res["error"]
     assert "Traceback" not in res["error"]
     # not even numpy: the plugin still loads (the engine is imported only inside a run)
     res = _check(profile, tmp_path, "--block", "numpy,scipy,pyproj,laspy,lazrs,matplotlib")
     assert res["loaded"] and res["started"] and len(res["algorithms"]) == len(EXPECTED)
-    assert 'pip install --user "numpy" "scipy" "pyproj" "laspy[lazrs]>=2"' in res["error"]
+    assert "numpy, scipy, pyproj, laspy, lazrs" in res["error"] and "python3-numpy python3-scipy" in res["error"]
 
 
 # -- real samples ----------------------------------------------------------------------------

@@ -4,11 +4,13 @@ from .classify import AccuracyAssessment, MaximumLikelihood
 from .intensity import CorrectIntensity
 from .quality import StripQualityReport
 from .rasters import MakeDsm, MakeIntensity
+from .setup import InstallDependencies
 from .simulate import SimulateMission
 from .tpu import PropagatedUncertainty
 
 ALGORITHMS = [SimulateMission, CalibrateStrips, ApplyCalibration, StripQualityReport, CorrectIntensity,
-              PropagatedUncertainty, MakeDsm, MakeIntensity, MaximumLikelihood, AccuracyAssessment]
+              PropagatedUncertainty, MakeDsm, MakeIntensity, MaximumLikelihood, AccuracyAssessment,
+              InstallDependencies]
 
 
 def all_algorithms():

@@ -29,6 +29,19 @@ def tr(text):
     return QCoreApplication.translate("lidarcal", text)
 
 
+def warn(feedback, message):
+    """A warning as QGIS users expect it: ``pushWarning`` (QGIS >= 3.16, so every supported
+    version; shown as ``WARNING:`` by qgis_process and in orange in the Processing log), else
+    ``pushInfo`` with a ``Warning:`` prefix. Never ``reportError`` (qgis_process prints it as ERROR:).
+    """
+    if feedback is None:
+        return
+    if hasattr(feedback, "pushWarning"):
+        feedback.pushWarning(message)
+    else:  # pragma: no cover - QGIS < 3.16
+        feedback.pushInfo("Warning: " + message)
+
+
 class LidarcalAlgorithm(QgsProcessingAlgorithm):
     """Base class: naming, grouping, help, error translation and file helpers."""
 
@@ -114,6 +127,15 @@ class LidarcalAlgorithm(QgsProcessingAlgorithm):
         return path
 
     # -- outputs -------------------------------------------------------------------------------
+    def write_output(self, path, write, *args, **kwargs):
+        """Every output file of the algorithms is written here: ``write(path, *args, **kwargs)``.
+
+        The one place where output checks (no overwriting an input, a temporary name renamed
+        when complete) hook in; returns ``path``.
+        """
+        write(path, *args, **kwargs)
+        return path
+
     @staticmethod
     def load_on_completion(context, path, layer_name, output_name, style=None, vector=False):
         """Ask Processing to add ``path`` to the project when the run ends, styled by ``style``."""

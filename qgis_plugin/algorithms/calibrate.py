@@ -9,7 +9,7 @@ from qgis.core import (QgsProcessingException, QgsProcessingOutputMultipleLayers
 
 from .. import calibration_view, plots
 from .. import engine as bridge
-from .base import CALIB_FILTER, CONTROL_FILTER, LidarcalAlgorithm, TRAJ_FILTER, tr
+from .base import CALIB_FILTER, CONTROL_FILTER, LidarcalAlgorithm, TRAJ_FILTER, tr, warn
 
 NAMES = calibration_view.NAMES
 
@@ -146,21 +146,21 @@ class CalibrateStrips(LidarcalAlgorithm):
                                progress=bridge.progress_for(feedback, 0.0, 0.95), cancel=bridge.cancel_for(feedback),
                                **options)
         out = self.parameterAsFileOutput(parameters, "OUTPUT", context)
-        result.save(out)
+        self.write_output(out, result.save)
         data = result.to_dict()
         for name, _label, v, s, unit, st in calibration_view.rows(data):
             feedback.pushInfo("%-5s %12s ± %-10s %-2s %s" % (name, calibration_view.fmt(v, unit),
                                                           calibration_view.fmt(s, unit), unit, st))
         for w in result.warnings:
-            feedback.reportError(w, fatalError=False)
+            warn(feedback, w)
         res = {"OUTPUT": out, "SIGMA0": float(result.sigma0), "ESTIMATED": ",".join(result.solved)}
         png = self.parameterAsFileOutput(parameters, "PLOT", context)
         if png:
-            plots.save_png(plots.calibration_figure(data), png)
+            self.write_output(png, lambda p: plots.save_png(plots.calibration_figure(data), p))
             res["PLOT"] = png
         html = self.parameterAsFileOutput(parameters, "REPORT", context)
         if html:
-            calibration_report(data, png).save(html)
+            self.write_output(html, calibration_report(data, png).save)
             res["REPORT"] = html
         return res
 
@@ -217,7 +217,7 @@ class ApplyCalibration(LidarcalAlgorithm):
                                                 "output folder") % dst)
             dims = ({"CalibDX": corr[:, 0].astype("float32"), "CalibDY": corr[:, 1].astype("float32"),
                      "CalibDZ": corr[:, 2].astype("float32")} if extra else None)
-            las.write_las(dst, strip, xyz=xyz, extra_dims=dims)
+            self.write_output(dst, las.write_las, strip, xyz=xyz, extra_dims=dims)
             big = float(np.abs(corr).max()) if len(corr) else 0.0
             biggest = max(biggest, big)
             outs.append(dst)

@@ -94,7 +94,7 @@ class MaximumLikelihood(LidarcalAlgorithm):
             for sig in clf.signatures(band_names=names):
                 rows.append([sig["class"], sig["n"]] + ["%.3f ± %.3f" % (m, s) for m, s in zip(sig["mean"], sig["std"])])
             rep.table(rows, ["class", "training pixels"] + names, caption="mean ± std per band")
-            rep.save(report_path)
+            self.write_output(report_path, rep.save)
             result["REPORT"] = report_path
         self.load_on_completion(context, out, "Classification", "OUTPUT", "classes")
         return result
@@ -157,6 +157,6 @@ class AccuracyAssessment(LidarcalAlgorithm):
         page.table(rows, header, caption="Confusion matrix (rows: classification, columns: reference)")
         page.table([["Overall accuracy", "%.1f %%" % (100 * rep.overall_accuracy)], ["Kappa", "%.3f" % rep.kappa],
                     ["Samples", rep.n]], ["figure", "value"], caption="Summary")
-        page.save(out)
+        self.write_output(out, page.save)
         feedback.pushInfo(rep.text())
         return {"OUTPUT": out, "OVERALL_ACCURACY": float(rep.overall_accuracy), "KAPPA": float(rep.kappa)}

@@ -75,7 +75,7 @@ class CorrectIntensity(LidarcalAlgorithm):
                                            **options)
             stem = os.path.splitext(os.path.basename(path))[0]
             dst = os.path.join(out_dir, stem + "_icorr.laz")
-            radiometry.write_corrected_strip(dst, strip, res)
+            self.write_output(dst, radiometry.write_corrected_strip, strip, res)
             outs.append(dst)
             s = res.summary()
             rows.append([stem, s["points"], s["reference_range_m"], s["extinction_per_km"], s["n_clipped"],
@@ -88,6 +88,6 @@ class CorrectIntensity(LidarcalAlgorithm):
             rep = bridge.engine("report").Report("Intensity correction")
             rep.table(rows, ["strip", "points", "R_ref (m)", "extinction (1/km)", "clipped", "no normal"],
                       caption="Per-strip correction (Habib Eq. 35-36)")
-            rep.save(report_path)
+            self.write_output(report_path, rep.save)
             result["REPORT"] = report_path
         return result

@@ -22,7 +22,7 @@ from qgis.core import (QgsProcessingException, QgsProcessingOutputNumber, QgsPro
 
 from .. import engine as bridge
 from ..deps import LazyModule
-from .base import CALIB_FILTER, CONTROL_FILTER, LidarcalAlgorithm, TRAJ_FILTER, tr
+from .base import CALIB_FILTER, CONTROL_FILTER, LidarcalAlgorithm, TRAJ_FILTER, tr, warn
 
 np = LazyModule("numpy")  # imported on first use, never at plugin load
 
@@ -172,7 +172,7 @@ class StripQualityReport(LidarcalAlgorithm):
             feedback.pushInfo(tr("lidarcal.quality.assess_quality is not available: simple overlap statistics"))
             control = bridge.engine("io.control").read_control(ctrl) if ctrl else None
             page, res = overlap_quality(self, strips, traj, control, cal, pairs, maxd, maxp, feedback)
-            page.save(out)
+            self.write_output(out, page.save)
             return dict(res, OUTPUT=out)
         result = quality.assess_quality(
             strips, traj, control=ctrl, calibration=cal, pairs=pairs,
@@ -181,11 +181,11 @@ class StripQualityReport(LidarcalAlgorithm):
             icpatch={"max_distance": maxd, "max_points": maxp})
         page = bridge.engine("report").Report("Strip quality: relative and absolute accuracy")
         result.report(page)
-        page.save(out)
+        self.write_output(out, page.save)
         res = dict(summary(result), OUTPUT=out)
         js = self.parameterAsFileOutput(parameters, "JSON", context)
         if js:
-            result.save(js)
+            self.write_output(js, result.save)
             res["JSON"] = js
         for p in result.pairs:
             for state in ("before", "after"):
@@ -194,5 +194,5 @@ class StripQualityReport(LidarcalAlgorithm):
                     feedback.pushInfo("pair %s %s: RMS %.3f m -> %.3f m after ICPatch (%d pairs)"
                                       % (p["pair"], state, t.rms_before, t.rms_after, t.n))
         for w in result.warnings:
-            feedback.reportError(w, fatalError=False)
+            warn(feedback, w)
         return res

@@ -113,6 +113,6 @@ class PropagatedUncertainty(LidarcalAlgorithm):
             rep.table([[k, v] for k, v in sorted(tpu.load_uncertainty(unc_path).items())] if not tmp else
                       [[k, v] for k, v in sorted(self.uncertainty(parameters, context).items())],
                       ["source", "σ"], caption="A-priori uncertainties")
-            rep.save(report_path)
+            self.write_output(report_path, rep.save)
             result["REPORT"] = report_path
         return result
