@@ -263,23 +263,23 @@ def install(progress=None, cancel=None, log=None, find_links=None, python=None, 
         cmd += ["--find-links", str(find_links)]
     text = []
     try:
-        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                                env=_env(), **_no_window())
-        start, done = time.time(), 0.05
-        for line in proc.stdout:
-            text.append(line)
-            if log is not None:
-                log(line.rstrip())
-            if line.startswith(("Collecting", "Downloading", "Processing", "Installing", "Successfully")):
-                done = min(done + 0.15, 0.85)
-                say(done, line.strip()[:120])
-            if (cancel is not None and cancel()) or time.time() - start > timeout:
-                proc.kill()
-                proc.wait()
-                raise DependencyError("installation %s; nothing was changed" % (
-                    "cancelled by the user" if cancel is not None and cancel() else
-                    "stopped after %d s" % timeout))
-        rc = proc.wait()
+        with subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                              env=_env(), **_no_window()) as proc:
+            start, done = time.time(), 0.05
+            for line in proc.stdout:
+                text.append(line)
+                if log is not None:
+                    log(line.rstrip())
+                if line.startswith(("Collecting", "Downloading", "Processing", "Installing", "Successfully")):
+                    done = min(done + 0.15, 0.85)
+                    say(done, line.strip()[:120])
+                if (cancel is not None and cancel()) or time.time() - start > timeout:
+                    proc.kill()
+                    proc.wait()
+                    raise DependencyError("installation %s; nothing was changed" % (
+                        "cancelled by the user" if cancel is not None and cancel() else
+                        "stopped after %d s" % timeout))
+            rc = proc.wait()
         if rc != 0:
             raise DependencyError(explain_pip_failure(rc, "".join(text), target))
         got = sorted(os.listdir(tmp))
