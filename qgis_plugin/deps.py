@@ -27,7 +27,7 @@ import tempfile
 import time
 
 #: Pinned versions known to work together and with numpy 1.21 - 2.x: laspy 2.5.4 is pure Python
-#: (Python >= 3.8), lazrs 0.6.2 has binary wheels for CPython 3.8 - 3.13 on Windows (win_amd64),
+#: (Python >= 3.8), lazrs 0.6.2 has binary wheels for CPython 3.9 - 3.13 on Windows (win_amd64),
 #: macOS (x86_64, arm64) and Linux (manylinux2014). Checked: docs/qgis.md, "Dependencies".
 PINS = ("laspy==2.5.4", "lazrs==0.6.2")
 #: import names the installer provides
@@ -304,9 +304,10 @@ def install(progress=None, cancel=None, log=None, find_links=None, python=None, 
     return {"target": target, "python": python, "pins": list(PINS), "versions": versions, "log": "".join(text)}
 
 
-CHECK = ("import sys; sys.path.insert(0, sys.argv[1]); import json, numpy, scipy, scipy.spatial, laspy, lazrs; "
-         "r = {'numpy': numpy.__version__, 'scipy': scipy.__version__, 'laspy': laspy.__version__, "
+CHECK = ("import sys; sys.path.insert(0, sys.argv[1]); import json, numpy, laspy, lazrs; "
+         "r = {'numpy': numpy.__version__, 'laspy': laspy.__version__, "
          "'laspy_file': laspy.__file__, 'numpy_file': numpy.__file__}\n"
+         "try:\n import scipy.spatial; r['scipy'] = scipy.__version__\nexcept ImportError: r['scipy'] = None\n"
          "try:\n from osgeo import gdal; r['gdal'] = gdal.__version__\nexcept ImportError: r['gdal'] = None\n"
          "try:\n import pyproj; r['pyproj'] = pyproj.__version__\nexcept ImportError: r['pyproj'] = None\n"
          "print('LIDARCAL ' + json.dumps(r))")

@@ -60,6 +60,7 @@ def progress_for(feedback, start=0.0, stop=1.0):
         if message and message != state["last"]:
             state["last"] = message
             feedback.setProgressText(str(message))
+    _progress.feedback = feedback  # loops that get only the progress callable can still check cancel
     return _progress
 
 

@@ -8,8 +8,10 @@ outliers (birds, multipath) do not flatten the picture.
 from qgis.PyQt.QtGui import QColor
 from qgis.core import (QgsColorRampShader, QgsContrastEnhancement, QgsGradientColorRamp,
                        QgsGradientStop, QgsPalettedRasterRenderer, QgsProcessingLayerPostProcessorInterface,
-                       QgsRasterBandStats, QgsRasterLayer, QgsRasterShader, QgsSingleBandGrayRenderer,
+                       QgsRasterLayer, QgsRasterShader, QgsSingleBandGrayRenderer,
                        QgsSingleBandPseudoColorRenderer)
+
+from . import compat
 
 #: class code -> (name, colour): ASPRS-like codes, as the simulator's land cover and the LAS
 #: classification use them (2 soil/ground, 3 grass/low vegetation, 5 tree/high vegetation,
@@ -38,7 +40,7 @@ def class_palette(names=None):
 def _min_max(layer, band=1, cut=(0.02, 0.98)):
     lo, hi = layer.dataProvider().cumulativeCut(band, cut[0], cut[1])
     if not hi > lo:
-        stats = layer.dataProvider().bandStatistics(band, QgsRasterBandStats.Min | QgsRasterBandStats.Max)
+        stats = layer.dataProvider().bandStatistics(band, compat.STAT_MIN | compat.STAT_MAX)
         lo, hi = stats.minimumValue, stats.maximumValue
         if not hi > lo:
             hi = lo + 1.0
@@ -53,7 +55,7 @@ def style_dsm(layer, band=1):
                                         QgsGradientStop(0.66, QColor("#a6611a"))])
     fcn = QgsColorRampShader(lo, hi)
     fcn.setSourceColorRamp(ramp)
-    fcn.setColorRampType(QgsColorRampShader.Interpolated)
+    fcn.setColorRampType(compat.RAMP_LINEAR)
     fcn.classifyColorRamp(5, band)
     shader = QgsRasterShader()
     shader.setRasterShaderFunction(fcn)

@@ -607,6 +607,43 @@ def workflow(plugin, small_mission, tmp_path_factory):
     dlg.close()
 
 
+def test_dialog_install_button_runs_the_installer_algorithm(plugin, monkeypatch, tmp_path):
+    """The Data page shows what is missing; the button runs lidarcal:install_dependencies as a task
+    (progress bar, Cancel, log), which calls deps.install with the profile folder; a failure is one
+    line in the log. (The real pip run is tested through qgis_process, tests/test_qgis_process.py.)"""
+    from qgis_plugin import deps
+    from qgis_plugin.dialog import WorkflowDialog
+    real = deps.missing
+    monkeypatch.setattr(deps, "missing", lambda names: [n for n in names if n in ("laspy", "lazrs")] or real(names))
+    calls = []
+
+    def fake_install(**kw):
+        calls.append(kw)
+        kw["progress"](0.5, "Collecting laspy==2.5.4")
+        if len(calls) == 2:
+            raise deps.DependencyError("pip could not download laspy==2.5.4 (no network ...)")
+        return {"target": kw["target"], "python": "/usr/bin/python3", "pins": list(deps.PINS),
+                "versions": {"numpy": "1.24.2", "scipy": "1.10.1", "gdal": "3.6.2", "pyproj": "3.4.1",
+                             "laspy": "2.5.4"}}
+
+    monkeypatch.setattr(deps, "install", fake_install)
+    dlg = WorkflowDialog(None)
+    assert dlg.refresh_deps() == ["laspy", "lazrs"]
+    assert "missing: laspy, lazrs" in dlg.deps_status.text() and dlg.install_btn.isEnabled()
+    done = []
+    dlg.step_finished.connect(lambda a, ok: done.append((a, ok)))
+    assert dlg.run_install() is not None
+    assert qgis_harness.wait_for(lambda: done, timeout=60)
+    assert done == [("lidarcal:install_dependencies", True)], dlg.log.toPlainText()
+    assert calls[0]["target"] == deps.packages_dir() and calls[0]["find_links"] is None
+    assert "installed laspy==2.5.4,lazrs==0.6.2 into %s" % deps.packages_dir() in dlg.log.toPlainText()
+    assert dlg.run_install() is not None
+    assert qgis_harness.wait_for(lambda: len(done) == 2, timeout=60)
+    assert done[1] == ("lidarcal:install_dependencies", False)
+    assert "no network" in dlg.log.toPlainText()
+    dlg.close()
+
+
 def test_dialog_simulate_button_fills_the_data_page(plugin, tmp_path):
     from qgis_plugin.dialog import WorkflowDialog
     dlg = WorkflowDialog(None)

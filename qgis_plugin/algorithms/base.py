@@ -9,10 +9,11 @@ import os
 
 from qgis.PyQt.QtCore import QCoreApplication
 from qgis.PyQt.QtGui import QIcon
-from qgis.core import (QgsProcessing, QgsProcessingAlgorithm, QgsProcessingContext, QgsProcessingException,
+from qgis.core import (QgsProcessingAlgorithm, QgsProcessingContext, QgsProcessingException,
                        QgsProcessingParameterFile, QgsProcessingParameterMultipleLayers,
                        QgsProcessingUtils)
 
+from .. import compat
 from .. import engine as bridge
 from ..styles import StylePostProcessor
 
@@ -74,7 +75,7 @@ class LidarcalAlgorithm(QgsProcessingAlgorithm):
 
     def flags(self):
         # the engine is thread-safe per call; Processing may run it in a background task
-        return super().flags() & ~QgsProcessingAlgorithm.FlagNoThreading
+        return super().flags() & ~compat.NO_THREADING
 
     # -- running -------------------------------------------------------------------------------
     def processAlgorithm(self, parameters, context, feedback):
@@ -89,14 +90,14 @@ class LidarcalAlgorithm(QgsProcessingAlgorithm):
 
     # -- parameter helpers ---------------------------------------------------------------------
     def add_strips(self, name="STRIPS", description="LAS/LAZ strips", optional=False):
-        p = QgsProcessingParameterMultipleLayers(name, tr(description), QgsProcessing.TypeFile,
+        p = QgsProcessingParameterMultipleLayers(name, tr(description), compat.SOURCE_FILE,
                                                  optional=optional)
         p.setHelp(tr("One or more LAS/LAZ files (" + LAS_FILTER + "). A file holding several "
                      "point source ids is split into one strip per id."))
         self.addParameter(p)
 
     def add_file(self, name, description, file_filter, optional=False, extension=None):
-        p = QgsProcessingParameterFile(name, tr(description), QgsProcessingParameterFile.File,
+        p = QgsProcessingParameterFile(name, tr(description), compat.FILE,
                                        extension or "", optional=optional, fileFilter=file_filter)
         self.addParameter(p)
         return p

@@ -2,11 +2,12 @@
 import os
 
 from qgis.core import (QgsProcessingException, QgsProcessingOutputMultipleLayers, QgsProcessingOutputNumber,
-                       QgsProcessingOutputString, QgsProcessingParameterBoolean, QgsProcessingParameterDefinition,
+                       QgsProcessingOutputString, QgsProcessingParameterBoolean,
                        QgsProcessingParameterEnum,
                        QgsProcessingParameterFileDestination, QgsProcessingParameterFolderDestination,
                        QgsProcessingParameterNumber, QgsProcessingParameterString)
 
+from .. import compat
 from .. import calibration_view, plots
 from .. import engine as bridge
 from .base import CALIB_FILTER, CONTROL_FILTER, LidarcalAlgorithm, TRAJ_FILTER, tr, warn
@@ -97,18 +98,18 @@ class CalibrateStrips(LidarcalAlgorithm):
         self.addParameter(QgsProcessingParameterEnum("PARAMS", tr("Parameters to solve (empty = automatic)"),
                                                      options=list(NAMES), allowMultiple=True, optional=True))
         self.addParameter(QgsProcessingParameterNumber("MAX_DISTANCE", tr("Point-patch distance threshold (m)"),
-                                                       QgsProcessingParameterNumber.Double, 1.5, minValue=0.01))
+                                                       compat.DOUBLE, 1.5, minValue=0.01))
         self.addParameter(QgsProcessingParameterNumber("ITERATIONS", tr("Maximum iterations"),
-                                                       QgsProcessingParameterNumber.Integer, 10, minValue=1,
+                                                       compat.INTEGER, 10, minValue=1,
                                                        maxValue=50))
         self.addParameter(QgsProcessingParameterNumber("MAX_POINTS", tr("Points per strip pair (0 = engine default)"),
-                                                       QgsProcessingParameterNumber.Integer, 0, minValue=0))
+                                                       compat.INTEGER, 0, minValue=0))
         # the GNSS/INS error model behind the honest sigmas (advanced: defaults of a POS AV 610 class
         # post-processed trajectory; take them from the trajectory's processing report)
         for key, label, default, lo in GNSS_INS:
-            p = QgsProcessingParameterNumber(key, tr(label), QgsProcessingParameterNumber.Double, default,
+            p = QgsProcessingParameterNumber(key, tr(label), compat.DOUBLE, default,
                                              minValue=lo)
-            p.setFlags(p.flags() | QgsProcessingParameterDefinition.FlagAdvanced)
+            p.setFlags(p.flags() | compat.ADVANCED)
             self.addParameter(p)
         self.addParameter(QgsProcessingParameterFileDestination("OUTPUT", tr("Calibration result"), CALIB_FILTER))
         self.addParameter(QgsProcessingParameterFileDestination("REPORT", tr("Calibration report"),

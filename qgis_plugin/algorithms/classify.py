@@ -1,12 +1,13 @@
 """Processing algorithms: maximum-likelihood classification and accuracy assessment."""
 import os
 
-from qgis.core import (QgsProcessing, QgsProcessingException, QgsProcessingOutputNumber,
+from qgis.core import (QgsProcessingException, QgsProcessingOutputNumber,
                        QgsProcessingParameterFeatureSource, QgsProcessingParameterField,
                        QgsProcessingParameterFileDestination, QgsProcessingParameterMultipleLayers,
                        QgsProcessingParameterNumber, QgsProcessingParameterRasterDestination,
                        QgsProcessingParameterRasterLayer)
 
+from .. import compat
 from .. import engine as bridge
 from ..deps import LazyModule
 from .base import LidarcalAlgorithm, tr
@@ -50,15 +51,15 @@ class MaximumLikelihood(LidarcalAlgorithm):
 
     def initAlgorithm(self, config=None):
         self.addParameter(QgsProcessingParameterMultipleLayers("RASTERS", tr("Rasters to classify (same grid)"),
-                                                               QgsProcessing.TypeRaster))
+                                                               compat.SOURCE_RASTER))
         self.addParameter(QgsProcessingParameterRasterLayer("TRAINING_RASTER", tr("Training class raster"),
                                                             optional=True))
         self.addParameter(QgsProcessingParameterFeatureSource("TRAINING", tr("Training polygons/points"),
-                                                              [QgsProcessing.TypeVectorAnyGeometry], optional=True))
+                                                              [compat.SOURCE_VECTOR_ANY], optional=True))
         self.addParameter(QgsProcessingParameterField("CLASS_FIELD", tr("Class field"), "class", "TRAINING",
-                                                      QgsProcessingParameterField.Numeric, optional=True))
+                                                      compat.FIELD_NUMERIC, optional=True))
         self.addParameter(QgsProcessingParameterNumber("REJECT", tr("Rejection probability (0 = classify all)"),
-                                                       QgsProcessingParameterNumber.Double, 0.0, minValue=0.0,
+                                                       compat.DOUBLE, 0.0, minValue=0.0,
                                                        maxValue=0.999999))
         self.addParameter(QgsProcessingParameterRasterDestination("OUTPUT", tr("Classification")))
         self.addParameter(QgsProcessingParameterFileDestination("REPORT", tr("Signatures report"), HTML_FILTER,
@@ -82,7 +83,7 @@ class MaximumLikelihood(LidarcalAlgorithm):
         feedback.setProgress(50)
         classes = classify.classify_stack(clf, stack)
         out = self.parameterAsOutputLayer(parameters, "OUTPUT", context)
-        classify.write_class_raster(out, classes, grid)
+        self.write_output(out, classify.write_class_raster, classes, grid)
         feedback.setProgress(90)
         result = {"OUTPUT": out, "N_CLASSES": int(len(clf.classes_))}
         report_path = self.parameterAsFileOutput(parameters, "REPORT", context)
@@ -117,9 +118,9 @@ class AccuracyAssessment(LidarcalAlgorithm):
         self.addParameter(QgsProcessingParameterRasterLayer("REFERENCE_RASTER", tr("Reference class raster"),
                                                             optional=True))
         self.addParameter(QgsProcessingParameterFeatureSource("REFERENCE", tr("Reference points/polygons"),
-                                                              [QgsProcessing.TypeVectorAnyGeometry], optional=True))
+                                                              [compat.SOURCE_VECTOR_ANY], optional=True))
         self.addParameter(QgsProcessingParameterField("CLASS_FIELD", tr("Reference class field"), "class",
-                                                      "REFERENCE", QgsProcessingParameterField.Numeric, optional=True))
+                                                      "REFERENCE", compat.FIELD_NUMERIC, optional=True))
         self.addParameter(QgsProcessingParameterFileDestination("OUTPUT", tr("Accuracy report"), HTML_FILTER))
         self.addOutput(QgsProcessingOutputNumber("OVERALL_ACCURACY", tr("Overall accuracy")))
         self.addOutput(QgsProcessingOutputNumber("KAPPA", tr("Kappa")))

@@ -4,6 +4,7 @@ import os
 from qgis.core import (QgsProcessingOutputMultipleLayers, QgsProcessingParameterFileDestination,
                        QgsProcessingParameterFolderDestination, QgsProcessingParameterNumber)
 
+from .. import compat
 from .. import engine as bridge
 from .base import LidarcalAlgorithm, TRAJ_FILTER, tr
 
@@ -42,7 +43,7 @@ class CorrectIntensity(LidarcalAlgorithm):
         self.add_strips()
         self.add_file("TRAJECTORY", "Trajectory (SBET or text)", TRAJ_FILTER)
         for name, label, _kw, default, lo, hi in OPTIONS:
-            self.addParameter(QgsProcessingParameterNumber(name, tr(label), QgsProcessingParameterNumber.Double,
+            self.addParameter(QgsProcessingParameterNumber(name, tr(label), compat.DOUBLE,
                                                            default, minValue=lo, maxValue=hi))
         self.addParameter(QgsProcessingParameterFolderDestination("OUTPUT", tr("Output folder")))
         self.addParameter(QgsProcessingParameterFileDestination("REPORT", tr("Correction report"),

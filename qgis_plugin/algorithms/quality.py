@@ -20,6 +20,7 @@ from qgis.core import (QgsProcessingException, QgsProcessingOutputNumber, QgsPro
                        QgsProcessingParameterFileDestination, QgsProcessingParameterNumber,
                        QgsProcessingParameterString)
 
+from .. import compat
 from .. import engine as bridge
 from ..deps import LazyModule
 from .base import CALIB_FILTER, CONTROL_FILTER, LidarcalAlgorithm, TRAJ_FILTER, tr, warn
@@ -128,9 +129,9 @@ class StripQualityReport(LidarcalAlgorithm):
         self.add_file("CALIBRATION", "Calibration result (before/after)", CALIB_FILTER, optional=True)
         self.addParameter(QgsProcessingParameterString("PAIRS", tr("Strip pairs"), defaultValue="auto"))
         self.addParameter(QgsProcessingParameterNumber("MAX_DISTANCE", tr("Point-patch distance threshold (m)"),
-                                                       QgsProcessingParameterNumber.Double, 1.5, minValue=0.01))
+                                                       compat.DOUBLE, 1.5, minValue=0.01))
         self.addParameter(QgsProcessingParameterNumber("MAX_POINTS", tr("Points per pair (ICPatch)"),
-                                                       QgsProcessingParameterNumber.Integer, 20000, minValue=100))
+                                                       compat.INTEGER, 20000, minValue=100))
         self.addParameter(QgsProcessingParameterBoolean("PROFILE", tr("Profile across a building (Figure 4)"),
                                                         defaultValue=True))
         self.addParameter(QgsProcessingParameterFileDestination("OUTPUT", tr("Quality report"),

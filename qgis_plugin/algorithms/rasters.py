@@ -2,6 +2,7 @@
 from qgis.core import (QgsProcessingParameterNumber, QgsProcessingParameterRasterDestination,
                        QgsProcessingParameterString, QgsProcessingOutputNumber)
 
+from .. import compat
 from .. import engine as bridge
 from ..deps import LazyModule
 from .base import LidarcalAlgorithm, tr
@@ -36,9 +37,9 @@ class _RasterAlgorithm(LidarcalAlgorithm):
     def initAlgorithm(self, config=None):
         self.add_strips()
         self.addParameter(QgsProcessingParameterNumber("CELL", tr("Cell size (m)"),
-                                                       QgsProcessingParameterNumber.Double, 1.0, minValue=0.01))
+                                                       compat.DOUBLE, 1.0, minValue=0.01))
         self.addParameter(QgsProcessingParameterNumber("WINDOW", tr("Gap-fill window (cells, 0 = none)"),
-                                                       QgsProcessingParameterNumber.Integer, 2, minValue=0))
+                                                       compat.INTEGER, 2, minValue=0))
         self.extra_parameters()
         self.addParameter(QgsProcessingParameterRasterDestination("OUTPUT", tr(self.DISPLAY)))
         self.addOutput(QgsProcessingOutputNumber("VALID_CELLS", tr("Cells with data")))
@@ -62,7 +63,7 @@ class _RasterAlgorithm(LidarcalAlgorithm):
         product = self.make(raster, strips, xyz, cell, window, crs, parameters, context,
                             bridge.progress_for(feedback, 0.1, 0.9))
         cancel.check()
-        product.write(out)
+        self.write_output(out, product.write)
         valid = int(np.isfinite(product.array).sum())
         feedback.pushInfo(tr("%s: %d x %d cells, %d with data") % (out, product.grid.width, product.grid.height, valid))
         self.load_on_completion(context, out, self.LAYER, "OUTPUT", self.STYLE)
@@ -101,7 +102,9 @@ class MakeIntensity(_RasterAlgorithm):
         wanted = self.parameterAsString(parameters, "DIMENSION", context).strip()
         name = pick_intensity_dim(strips[0].dims, wanted)
         values = []
+        cancel = bridge.cancel_for(getattr(progress, "feedback", None))
         for s in strips:
+            cancel.check()
             if name not in s.dims:
                 from lidarcal.errors import InputError
                 raise InputError("strip %s has no %r dimension; correct all strips or choose the dimension" % (s.name, name))

@@ -5,8 +5,9 @@ Runs :func:`qgis_plugin.deps.install`: the QGIS Python's pip with ``--no-deps --
 GDAL and pyproj are never installed or upgraded (docs/qgis.md, "Dependencies").
 """
 from qgis.core import (QgsProcessingException, QgsProcessingOutputString, QgsProcessingParameterBoolean,
-                       QgsProcessingParameterDefinition, QgsProcessingParameterFile)
+                       QgsProcessingParameterFile)
 
+from .. import compat
 from .. import deps
 from .base import LidarcalAlgorithm, tr
 
@@ -29,8 +30,8 @@ class InstallDependencies(LidarcalAlgorithm):
                                           defaultValue=False)
         self.addParameter(p)
         p = QgsProcessingParameterFile("WHEELS", tr("Folder of downloaded wheels (offline install)"),
-                                       QgsProcessingParameterFile.Folder, optional=True)
-        p.setFlags(p.flags() | QgsProcessingParameterDefinition.FlagAdvanced)
+                                       compat.FOLDER, optional=True)
+        p.setFlags(p.flags() | compat.ADVANCED)
         self.addParameter(p)
         self.addOutput(QgsProcessingOutputString("TARGET", tr("Installed into")))
         self.addOutput(QgsProcessingOutputString("INSTALLED", tr("Installed packages")))

@@ -7,6 +7,7 @@ from qgis.core import (QgsProcessingException, QgsProcessingOutputFile,
                        QgsProcessingParameterEnum, QgsProcessingParameterFolderDestination,
                        QgsProcessingParameterNumber, QgsProcessingParameterString)
 
+from .. import compat
 from .. import engine as bridge
 from .. import samples
 from .base import LidarcalAlgorithm, tr
@@ -61,7 +62,7 @@ class SimulateMission(LidarcalAlgorithm):
     def initAlgorithm(self, config=None):
         self.addParameter(QgsProcessingParameterEnum("PRESET", tr("Preset"), options=list(PRESETS), defaultValue=0))
         self.addParameter(QgsProcessingParameterNumber("SEED", tr("Random seed"),
-                                                       QgsProcessingParameterNumber.Integer, 1, minValue=0))
+                                                       compat.INTEGER, 1, minValue=0))
         self.addParameter(QgsProcessingParameterString("BIASES", tr("Biases (empty = preset)"),
                                                        optional=True, defaultValue=""))
         self.addParameter(QgsProcessingParameterFolderDestination("OUTPUT", tr("Output folder")))

@@ -8,6 +8,7 @@ from qgis.core import (QgsProcessingOutputMultipleLayers, QgsProcessingOutputNum
                        QgsProcessingParameterFileDestination, QgsProcessingParameterFolderDestination,
                        QgsProcessingParameterCrs, QgsProcessingParameterNumber)
 
+from .. import compat
 from .. import engine as bridge
 from ..deps import LazyModule
 from .base import LidarcalAlgorithm, TRAJ_FILTER, tr
@@ -51,7 +52,7 @@ class PropagatedUncertainty(LidarcalAlgorithm):
         self.addParameter(QgsProcessingParameterCrs("CRS", tr("CRS of the points when the LAS has none"),
                                                     optional=True))
         for name, label, _keys, _f, default in SIGMAS:
-            self.addParameter(QgsProcessingParameterNumber(name, tr(label), QgsProcessingParameterNumber.Double,
+            self.addParameter(QgsProcessingParameterNumber(name, tr(label), compat.DOUBLE,
                                                            default, minValue=0.0))
         self.addParameter(QgsProcessingParameterFolderDestination("OUTPUT", tr("Output folder")))
         self.addParameter(QgsProcessingParameterFileDestination("REPORT", tr("TPU report"), "HTML files (*.html)",
