@@ -221,9 +221,15 @@ NETWORK_SIGNS = ("NewConnectionError", "Temporary failure in name resolution", "
                  "No matching distribution found", "Could not find a version")
 
 
-def explain_pip_failure(rc, text, target):
+def explain_pip_failure(rc, text, target, find_links=None):
     """One sentence for a failed pip run: no pip, no network, or pip's own last line."""
     lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
+    if find_links and "No matching distribution found" in text:
+        return ("the folder %s holds no wheel of %s for this Python (CPython %d.%d); download them with "
+                "`pip download --no-deps --only-binary=:all: --python-version %d.%d %s` on a machine of the "
+                "same system, or install without the folder when PyPI is reachable" % (
+                    find_links, " / ".join(PINS), sys.version_info[0], sys.version_info[1],
+                    sys.version_info[0], sys.version_info[1], " ".join(PINS)))
     if "No module named pip" in text:
         return ("the Python that QGIS runs has no pip; install it (Debian/Ubuntu: `sudo apt install python3-pip`; "
                 "Windows: OSGeo4W installer, package python3-pip; macOS: it comes with the QGIS bundle) and "
@@ -281,7 +287,7 @@ def install(progress=None, cancel=None, log=None, find_links=None, python=None, 
                         "stopped after %d s" % timeout))
             rc = proc.wait()
         if rc != 0:
-            raise DependencyError(explain_pip_failure(rc, "".join(text), target))
+            raise DependencyError(explain_pip_failure(rc, "".join(text), target, find_links))
         got = sorted(os.listdir(tmp))
         bad = [n for n in got if n.split("-")[0].split(".")[0].lower() in NEVER_INSTALL]
         if bad:  # --no-deps makes this impossible; keep the promise checked anyway

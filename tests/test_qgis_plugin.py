@@ -234,6 +234,29 @@ def test_real_python_is_found_and_pip_failures_are_explained(tmp_path):
     assert sorted(os.listdir(target.parent)) == ["lidarcal-packages"] and (target / "keep.txt").read_text() == "old"
 
 
+def test_installer_cancel_and_pip_errors_leave_the_folder_as_it_was(tmp_path, monkeypatch):
+    """Cancel stops pip at its next output line; pip's own error (an unknown version) is reported
+    with pip's last ERROR line; neither touches the existing folder nor leaves a temporary one."""
+    from qgis_plugin import deps
+    py = deps.find_python()
+    target = tmp_path / "python" / "lidarcal-packages"
+    target.mkdir(parents=True)
+    (target / "keep.txt").write_text("old")
+    for k, v in {"PIP_INDEX_URL": "http://127.0.0.1:9/simple", "PIP_RETRIES": "0", "PIP_TIMEOUT": "2",
+                 "PIP_NO_CACHE_DIR": "1"}.items():
+        monkeypatch.setenv(k, v)
+    seen = []
+    with pytest.raises(deps.DependencyError, match="cancelled by the user; nothing was changed"):
+        deps.install(target=str(target), python=py, cancel=lambda: True, log=seen.append)
+    assert seen  # pip had started
+    wheels = tmp_path / "wheels"
+    wheels.mkdir()
+    monkeypatch.setenv("PIP_NO_INDEX", "1")
+    with pytest.raises(deps.DependencyError, match="holds no wheel of laspy==2.5.4 / lazrs==0.6.2"):
+        deps.install(target=str(target), python=py, find_links=str(wheels))
+    assert sorted(os.listdir(target.parent)) == ["lidarcal-packages"] and (target / "keep.txt").read_text() == "old"
+
+
 def test_warnings_use_push_warning_not_report_error():
     from qgis.core import QgsProcessingFeedback
     from qgis_plugin.algorithms import base

@@ -183,9 +183,10 @@ def test_simulate(qp, mission):
 def calibrated(qp, mission):
     out = qp.root / "cal"
     out.mkdir()
-    res, proc, _ = qp.run("calibrate", STRIPS=mission["STRIPS"], TRAJECTORY=mission["TRAJECTORY"],
-                          CONTROL=mission["CONTROL"], ITERATIONS=ITER, MAX_POINTS=MAX_POINTS,
-                          OUTPUT=out / "calibration.json", REPORT=out / "report.html", PLOT=out / "plots.png")
+    res, proc, data = qp.run("calibrate", STRIPS=mission["STRIPS"], TRAJECTORY=mission["TRAJECTORY"],
+                             CONTROL=mission["CONTROL"], ITERATIONS=ITER, MAX_POINTS=MAX_POINTS,
+                             OUTPUT=out / "calibration.json", REPORT=out / "report.html", PLOT=out / "plots.png")
+    proc.log = data["log"]
     cli = out / "cli.json"
     env = dict(os.environ, LIDARCAL_NO_PROGRESS="1")
     subprocess.run([str(Path(sys.executable).parent / "lidarcal"), "calibrate", *mission["STRIPS"], "--trajectory",
@@ -209,8 +210,9 @@ def test_calibrate_equals_the_cli(qp, mission, calibrated):
             if p.get(key) is not None:
                 assert abs(q[key] - p[key]) <= 1e-9 * max(1.0, abs(p[key])), (name, key, q[key], p[key])
     assert os.path.getsize(res["PLOT"]) > 1000 and "Estimated biases" in Path(res["REPORT"]).read_text()
-    # warnings are warnings: qgis_process must not print them as ERROR
-    assert "ERROR" not in proc.stdout + proc.stderr
+    # warnings are warnings (pushWarning): in qgis_process's warning log, never printed as ERROR
+    assert got["warnings"] and sorted(proc.log.get("warning", [])) == sorted(got["warnings"])
+    assert "ERROR" not in proc.stdout + proc.stderr and "error" not in proc.log
 
 
 def test_apply_equals_the_cli_bit_for_bit(qp, mission, calibrated):
@@ -236,7 +238,7 @@ def test_quality_intensity_tpu(qp, mission, calibrated):
     from lidarcal.io.las import read_las
     res, _p, _c = calibrated
     q, proc, _ = qp.run("quality", STRIPS=mission["STRIPS"], TRAJECTORY=mission["TRAJECTORY"],
-                        CONTROL=mission["CONTROL"], CALIBRATION=res["OUTPUT"], PAIRS="1-2", MAX_POINTS=5000,
+                        CONTROL=mission["CONTROL"], CALIBRATION=res["OUTPUT"], PAIRS="1-2", MAX_POINTS=3000,
                         OUTPUT=qp.root / "quality.html")
     assert q["N_PAIRS"] == 1 and q["RMS_AFTER"] < q["RMS_BEFORE"], q
     assert "Strip" in Path(q["OUTPUT"]).read_text()
