@@ -121,7 +121,6 @@ class WorkflowDialog(QDialog):
         form.addRow("Demo data", srow)
         # the packages QGIS does not ship (laspy, lazrs): status and the one-click installer
         self.deps_status = QLabel()
-        self.deps_status.setWordWrap(True)
         self.install_btn = QPushButton("Install missing packages")
         self.install_btn.setToolTip("Installs the pinned laspy and lazrs with the Python that QGIS runs into "
                                     "this QGIS profile (pip --no-deps --target); numpy, scipy, GDAL and pyproj "
@@ -373,10 +372,11 @@ class WorkflowDialog(QDialog):
         names = deps.missing(deps.NEEDS["core"])
         ours = [n for n in names if n in deps.INSTALLABLE]
         if not names:
-            self.deps_status.setText("all packages found (laspy, lazrs, numpy, scipy, pyproj)")
+            self.deps_status.setText("all found")
         else:
-            self.deps_status.setText("missing: %s%s" % (", ".join(names), "" if not ours else
-                                                        " - click 'Install missing packages'"))
+            self.deps_status.setText("missing: %s" % ", ".join(names))
+        self.deps_status.setToolTip("the engine needs laspy, lazrs, numpy, scipy and pyproj%s" % (
+            "" if not names else "; missing: %s" % ", ".join(names)))
         self.install_btn.setEnabled(bool(ours))
         return names
 

@@ -234,6 +234,51 @@ def test_real_python_is_found_and_pip_failures_are_explained(tmp_path):
     assert sorted(os.listdir(target.parent)) == ["lidarcal-packages"] and (target / "keep.txt").read_text() == "old"
 
 
+@pytest.mark.parametrize("system", ["windows", "macos", "linux"])
+def test_find_python_per_platform(system, tmp_path, monkeypatch):
+    """sys.executable is the QGIS program; the real interpreter is found where each installer puts
+    it (OSGeo4W: python3.exe/python.exe under sys.prefix; macOS: QGIS.app/Contents/MacOS/bin/python3;
+    Linux: <prefix>/bin/python3.X), and one of another Python version is skipped."""
+    from qgis_plugin import deps
+    real = os.path.realpath("/usr/bin/python3")
+    ver = "%d.%d" % sys.version_info[:2]
+
+    def link(path):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        os.symlink(real, path)
+        return str(path)
+
+    def other_version(path):  # answers like another Python would
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text("#!/bin/sh\necho '3.9.18 (main, Jan 1 2024)'\n")
+        path.chmod(0o755)
+        return str(path)
+
+    if system == "windows":
+        prefix = tmp_path / "OSGeo4W" / "apps" / "Python39"
+        other_version(prefix / "python3.exe")
+        want = link(prefix / "python.exe")
+        monkeypatch.setattr(deps.os, "name", "nt")
+        exe = tmp_path / "OSGeo4W" / "bin" / "qgis-ltr-bin.exe"
+    elif system == "macos":
+        macos = tmp_path / "QGIS.app" / "Contents" / "MacOS"
+        want = link(macos / "bin" / "python3")
+        prefix = tmp_path / "QGIS.app" / "Contents" / "Frameworks"
+        monkeypatch.setattr(deps.sys, "platform", "darwin")
+        exe = macos / "QGIS"
+    else:
+        prefix = tmp_path / "usr"
+        other_version(prefix / "bin" / ("python" + ver))
+        want = link(prefix / "bin" / "python3")
+        exe = prefix / "bin" / "qgis.bin"
+    exe.parent.mkdir(parents=True, exist_ok=True)
+    exe.write_text("")
+    for name in ("prefix", "exec_prefix", "base_prefix"):
+        monkeypatch.setattr(deps.sys, name, str(prefix))
+    monkeypatch.setattr(deps.sys, "executable", str(exe))
+    assert deps.find_python() == want
+
+
 def test_installer_cancel_and_pip_errors_leave_the_folder_as_it_was(tmp_path, monkeypatch):
     """Cancel stops pip at its next output line; pip's own error (an unknown version) is reported
     with pip's last ERROR line; neither touches the existing folder nor leaves a temporary one."""

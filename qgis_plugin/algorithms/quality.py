@@ -59,7 +59,11 @@ def overlap_quality(alg, strips, traj, ctrl, cal, pairs_text, max_distance, max_
     if cal:
         calib = bridge.engine("calibration")
         result = calib.CalibrationResult.load(cal)
-        states.append(("after", [calib.apply_calibration(s, traj, result)[0] for s in strips]))
+        after = []
+        for s in strips:
+            cancel.check()
+            after.append(calib.apply_calibration(s, traj, result)[0])
+        states.append(("after", after))
     n = len(strips)
     if pairs_text.lower() == "auto":
         todo = [(i, j) for i in range(n) for j in range(i + 1, n)
