@@ -104,11 +104,14 @@ def missing(names):
 
 
 def platform_python_hint():
-    """How to name the QGIS Python in a terminal, per platform (for messages)."""
+    """How to name the QGIS Python in a terminal, per platform (for messages; no subprocess)."""
     if os.name == "nt":
         return "python"  # in the OSGeo4W Shell, the QGIS Python is `python`
-    if sys.platform == "darwin":
-        return "/Applications/QGIS.app/Contents/MacOS/bin/python3"
+    if sys.platform == "darwin":  # the bundle QGIS runs from, else the standard location
+        here = os.path.join(os.path.dirname(sys.executable or ""), "bin", "python3")
+        return here if os.path.isfile(here) else "/Applications/QGIS.app/Contents/MacOS/bin/python3"
+    if os.path.normpath(sys.prefix) != "/usr" and os.path.isfile(os.path.join(sys.prefix, "bin", "python3")):
+        return os.path.join(sys.prefix, "bin", "python3")  # e.g. a conda or self-built QGIS
     return "/usr/bin/python3"
 
 

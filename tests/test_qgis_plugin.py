@@ -183,8 +183,8 @@ def test_missing_package_names_the_installer_and_a_command(plugin, monkeypatch, 
     from qgis_plugin import deps
     msg = deps.missing_message(["laspy", "lazrs"])
     assert "'Install missing packages'" in msg and "lidarcal > Setup > Install missing packages" in msg
-    cmd = '/usr/bin/python3 -m pip install --no-deps --only-binary=:all: --target "%s" laspy==2.5.4 lazrs==0.6.2' % (
-        deps.packages_dir())
+    cmd = '%s -m pip install --no-deps --only-binary=:all: --target "%s" laspy==2.5.4 lazrs==0.6.2' % (
+        deps.platform_python_hint(), deps.packages_dir())
     assert cmd in msg and "--user" not in msg
     assert deps.packages_dir().endswith(os.path.join("python", "lidarcal-packages"))
     # QGIS's own packages are named, never pip-installed
@@ -197,12 +197,22 @@ def test_missing_package_names_the_installer_and_a_command(plugin, monkeypatch, 
         run("dsm", {"STRIPS": [str(tmp_path / "x.laz")], "OUTPUT": str(tmp_path / "d.tif")})
 
 
-def test_install_command_per_platform(monkeypatch):
-    """Windows: `python` in the OSGeo4W Shell; macOS: the bundle's python3; Linux: /usr/bin/python3."""
+def test_install_command_per_platform(monkeypatch, tmp_path):
+    """Windows: `python` in the OSGeo4W Shell; macOS: the bundle's python3; Linux: /usr/bin/python3
+    (or <prefix>/bin/python3 for a QGIS built on another Python, e.g. conda)."""
     from qgis_plugin import deps
+    monkeypatch.setattr(deps.sys, "prefix", "/usr")
+    assert deps.install_command("T").startswith('/usr/bin/python3 -m pip install --no-deps')
+    (tmp_path / "bin").mkdir()
+    (tmp_path / "bin" / "python3").write_text("")
+    monkeypatch.setattr(deps.sys, "prefix", str(tmp_path))
+    assert deps.install_command("T").startswith(str(tmp_path / "bin" / "python3") + " -m pip install")
+    monkeypatch.setattr(deps.sys, "executable", str(tmp_path / "QGIS"))  # QGIS.app/Contents/MacOS/QGIS
     monkeypatch.setattr(deps.sys, "platform", "darwin")
-    assert deps.install_command("T").startswith("/Applications/QGIS.app/Contents/MacOS/bin/python3 -m pip install "
+    assert deps.install_command("T").startswith(str(tmp_path / "bin" / "python3") + " -m pip install "
                                                 "--no-deps --only-binary=:all: --target \"T\" laspy==")
+    monkeypatch.setattr(deps.sys, "executable", "/nowhere/QGIS")
+    assert deps.install_command("T").startswith("/Applications/QGIS.app/Contents/MacOS/bin/python3 -m pip")
     monkeypatch.setattr(deps.os, "name", "nt")
     assert deps.install_command("T").startswith("python -m pip install --no-deps")
     assert "OSGeo4W Shell" in deps.missing_message(["lazrs"])

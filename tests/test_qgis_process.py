@@ -128,7 +128,8 @@ def test_missing_packages_message_before_the_installer(qp):
     text = qp.before.stdout + qp.before.stderr
     assert qp.before.returncode != 0
     assert "laspy, lazrs are not installed" in text and "Install missing packages" in text
-    assert "--no-deps" in text and str(qp.profile / "python" / "lidarcal-packages") in text
+    assert "/usr/bin/python3 -m pip install --no-deps" in text
+    assert str(qp.profile / "python" / "lidarcal-packages") in text
     assert "Traceback" not in text
 
 
