@@ -312,6 +312,34 @@ def test_installer_cancel_and_pip_errors_leave_the_folder_as_it_was(tmp_path, mo
     assert sorted(os.listdir(target.parent)) == ["lidarcal-packages"] and (target / "keep.txt").read_text() == "old"
 
 
+def test_every_output_file_is_written_through_base_write_output():
+    """One place for output checks: algorithms call writers (save, write_las, ...) only inside
+    ``self.write_output(path, writer, ...)`` (algorithms/base.py)."""
+    import ast
+    writers = {"save", "save_png", "write_las", "write", "write_class_raster", "write_corrected_strip", "tpu_file"}
+    bad = []
+    for path in sorted((REPO / "qgis_plugin" / "algorithms").glob("*.py")):
+        tree = ast.parse(path.read_text())
+        parents = {c: n for n in ast.walk(tree) for c in ast.iter_child_nodes(n)}
+        for node in ast.walk(tree):
+            if not isinstance(node, ast.Call):
+                continue
+            name = getattr(node.func, "attr", getattr(node.func, "id", None))
+            if name in writers:
+                inside, up = False, parents.get(node)
+                while up is not None and not inside:  # an argument of write_output, or write_output itself
+                    inside = ((isinstance(up, ast.Call) and getattr(up.func, "attr", None) == "write_output") or
+                              (isinstance(up, ast.FunctionDef) and up.name == "write_output"))
+                    up = parents.get(up)
+                if not inside:
+                    bad.append("%s:%d %s" % (path.name, node.lineno, name))
+            elif isinstance(node.func, ast.Attribute) and node.func.attr == "write_output":
+                for arg in node.args[1:2]:  # the writer passed by reference
+                    if isinstance(arg, ast.Attribute) and arg.attr not in writers:
+                        bad.append("%s:%d unknown writer %s" % (path.name, node.lineno, arg.attr))
+    assert not bad, bad
+
+
 def test_warnings_use_push_warning_not_report_error():
     from qgis.core import QgsProcessingFeedback
     from qgis_plugin.algorithms import base

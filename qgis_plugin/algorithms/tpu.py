@@ -90,8 +90,11 @@ class PropagatedUncertainty(LidarcalAlgorithm):
                 cancel.check()
                 stem = os.path.splitext(os.path.basename(path))[0]
                 dst = os.path.join(out_dir, stem + "_tpu.laz")
-                summary = tpu.tpu_file(path, dst, traj, unc_path, cancel=cancel, **extra,
-                                       progress=bridge.progress_for(feedback, i / len(paths), (i + 1) / len(paths)))
+                got = {}
+                self.write_output(dst, lambda p: got.update(summary=tpu.tpu_file(
+                    path, p, traj, unc_path, cancel=cancel, **extra,
+                    progress=bridge.progress_for(feedback, i / len(paths), (i + 1) / len(paths)))))
+                summary = got["summary"]
                 outs.append(dst)
                 rows.append([stem, summary["points"], summary["median_std_h"], summary["median_std_z"],
                              summary["p95_std_z"]])
