@@ -78,16 +78,16 @@ class QgisProcess:
         with open(ini, "w") as fh:
             cp.write(fh)
 
-    def call(self, *args, timeout=300):
-        return subprocess.run([QGIS_PROCESS] + list(args), capture_output=True, text=True, env=self.env,
-                              cwd=str(self.root), timeout=timeout)
+    def call(self, *args, timeout=300, env=None):
+        return subprocess.run([QGIS_PROCESS] + list(args), capture_output=True, text=True,
+                              env=dict(self.env, **(env or {})), cwd=str(self.root), timeout=timeout)
 
-    def run(self, alg, check=True, **params):
+    def run(self, alg, check=True, env=None, **params):
         args = ["--json", "run", "lidarcal:" + alg, "--"]
         for key, value in params.items():
             for v in (value if isinstance(value, (list, tuple)) else [value]):
                 args.append("%s=%s" % (key, v))
-        proc = self.call(*args)
+        proc = self.call(*args, env=env)
         out = proc.stdout[proc.stdout.find("{"):]
         data = json.loads(out) if proc.returncode == 0 and out.strip() else None
         if check:
@@ -147,6 +147,25 @@ def test_installer_puts_pinned_laspy_lazrs_in_the_profile_and_nothing_else(qp):
     log = "\n".join(data["log"]["info"])
     assert "Successfully installed laspy-2.5.4 lazrs-0.6.2" in log
     assert "installed with %s" % QGIS_PYTHON in log
+
+
+def test_offline_reinstall_from_a_wheel_folder_replaces_the_folder(qp):
+    """No index at all (PIP_NO_INDEX): FORCE + 'Folder of downloaded wheels' (--find-links) installs
+    the same pins and swaps the folder in; nothing is left beside it."""
+    from qgis_plugin import deps
+    wheels = qp.root / "wheels"
+    subprocess.run([QGIS_PYTHON, "-m", "pip", "download", "-q", "--no-deps", "--only-binary=:all:", "-d",
+                    str(wheels)] + list(deps.PINS), check=True, env=qp.env, timeout=300)
+    target = qp.profile / "python" / "lidarcal-packages"
+    (target / "stale.txt").write_text("from the first install")
+    res, proc, data = qp.run("install_dependencies", FORCE="true", WHEELS=wheels,
+                             env={"PIP_NO_INDEX": "1", "PIP_CACHE_DIR": str(qp.root / "nocache")})
+    assert res["TARGET"] == str(target) and res["INSTALLED"] == ",".join(deps.PINS)
+    assert not (target / "stale.txt").exists()  # a new folder, swapped in whole
+    assert {n for n in os.listdir(target) if n.endswith(".dist-info")} == {
+        "laspy-2.5.4.dist-info", "lazrs-0.6.2.dist-info"}
+    assert not [n for n in os.listdir(target.parent) if n.startswith(".lidarcal-packages")]
+    assert "Processing " in "\n".join(data["log"]["info"])  # pip took the local files
 
 
 def test_qgis_numpy_scipy_gdal_still_import_after_the_install(qp):
