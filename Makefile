@@ -2,7 +2,7 @@
 PY_SYSTEM ?= /usr/bin/python3
 VENV      ?= .venv
 PY        := $(VENV)/bin/python
-DEBS      := python3-qgis qgis qgis-providers python3-gdal gdal-bin python3-numpy python3-scipy \
+DEBS      := python3-qgis qgis qgis-providers python3-pip python3-gdal gdal-bin python3-numpy python3-scipy \
              python3-pyproj proj-data python3-matplotlib python3-venv xvfb
 STAMP     := $(VENV)/.lidarcal-setup
 
