@@ -23,7 +23,7 @@ import qgis_harness  # noqa: E402
 SHOTS = REPO / "docs" / "screenshots" if os.environ.get("LIDARCAL_UPDATE_SCREENSHOTS") else REPO / "tests" / ".screenshots"
 SHOTS.mkdir(parents=True, exist_ok=True)
 EXPECTED = {"simulate", "rebuild_trajectory", "calibrate", "apply", "quality", "correct_intensity", "tpu", "dsm", "intensity",
-            "classify", "accuracy"}
+            "classify", "accuracy", "install_dependencies"}
 
 
 @pytest.fixture(scope="session")
@@ -178,16 +178,184 @@ def test_menu_action_opens_the_workflow_dialog(plugin):
     assert plug.dialog.pages.count() == 6
 
 
-def test_missing_package_gives_the_install_command(plugin, monkeypatch, tmp_path):
+def test_missing_package_names_the_installer_and_a_command(plugin, monkeypatch, tmp_path):
     from qgis.core import QgsProcessingException
     from qgis_plugin import deps
     msg = deps.missing_message(["laspy", "lazrs"])
-    assert 'python3 -m pip install --user "laspy[lazrs]>=2"' in msg
-    assert msg.count("laspy[lazrs]") == 1  # laspy and lazrs share one requirement
+    assert "'Install missing packages'" in msg and "lidarcal > Setup > Install missing packages" in msg
+    cmd = '%s -m pip install --no-deps --only-binary=:all: --target "%s" laspy==2.5.4 lazrs==0.6.2' % (
+        deps.platform_python_hint(), deps.packages_dir())
+    assert cmd in msg and "--user" not in msg
+    assert deps.packages_dir().endswith(os.path.join("python", "lidarcal-packages"))
+    # QGIS's own packages are named, never pip-installed
+    msg = deps.missing_message(["numpy", "laspy"])
+    assert "sudo apt install python3-numpy" in msg and "never installs it" in msg
+    assert "pip install" in msg and "numpy==" not in msg
     real = deps.missing
     monkeypatch.setattr(deps, "missing", lambda names: ["laspy"] if "laspy" in names else real(names))
-    with pytest.raises(QgsProcessingException, match=r'pip install --user "laspy\[lazrs\]>=2"'):
+    with pytest.raises(QgsProcessingException, match=r"Install missing packages.*--no-deps"):
         run("dsm", {"STRIPS": [str(tmp_path / "x.laz")], "OUTPUT": str(tmp_path / "d.tif")})
+
+
+def test_install_command_per_platform(monkeypatch, tmp_path):
+    """Windows: `python` in the OSGeo4W Shell; macOS: the bundle's python3; Linux: /usr/bin/python3
+    (or <prefix>/bin/python3 for a QGIS built on another Python, e.g. conda)."""
+    from qgis_plugin import deps
+    monkeypatch.setattr(deps.sys, "prefix", "/usr")
+    assert deps.install_command("T").startswith('/usr/bin/python3 -m pip install --no-deps')
+    (tmp_path / "bin").mkdir()
+    (tmp_path / "bin" / "python3").write_text("")
+    monkeypatch.setattr(deps.sys, "prefix", str(tmp_path))
+    assert deps.install_command("T").startswith(str(tmp_path / "bin" / "python3") + " -m pip install")
+    monkeypatch.setattr(deps.sys, "executable", str(tmp_path / "QGIS"))  # QGIS.app/Contents/MacOS/QGIS
+    monkeypatch.setattr(deps.sys, "platform", "darwin")
+    assert deps.install_command("T").startswith(str(tmp_path / "bin" / "python3") + " -m pip install "
+                                                "--no-deps --only-binary=:all: --target \"T\" laspy==")
+    monkeypatch.setattr(deps.sys, "executable", "/nowhere/QGIS")
+    assert deps.install_command("T").startswith("/Applications/QGIS.app/Contents/MacOS/bin/python3 -m pip")
+    monkeypatch.setattr(deps.os, "name", "nt")
+    assert deps.install_command("T").startswith("python -m pip install --no-deps")
+    assert "OSGeo4W Shell" in deps.missing_message(["lazrs"])
+
+
+def test_real_python_is_found_and_pip_failures_are_explained(tmp_path):
+    from qgis_plugin import deps
+    py = deps.find_python()
+    out = subprocess.run([py, "-c", "import sys; print(sys.version)"], capture_output=True, text=True)
+    assert out.stdout.strip() == sys.version  # the interpreter QGIS embeds, same build
+    assert "no pip" in deps.explain_pip_failure(1, "/usr/bin/python3: No module named pip", "T")
+    net = deps.explain_pip_failure(1, "ERROR: Could not find a version that satisfies the requirement laspy==2.5.4\n"
+                                      "ERROR: No matching distribution found for laspy==2.5.4", "T")
+    assert "no network" in net and "Folder of downloaded wheels" in net
+    # no network, no cache: pip fails, the message says so and the old folder stays as it was
+    target = tmp_path / "python" / "lidarcal-packages"
+    target.mkdir(parents=True)
+    (target / "keep.txt").write_text("old")
+    env = {"PIP_INDEX_URL": "http://127.0.0.1:9/simple", "PIP_RETRIES": "0", "PIP_TIMEOUT": "2",
+           "PIP_NO_CACHE_DIR": "1"}
+    saved = {k: os.environ.get(k) for k in env}
+    os.environ.update(env)
+    try:
+        with pytest.raises(deps.DependencyError, match="no network"):
+            deps.install(target=str(target), python=py, timeout=120)
+    finally:
+        for k, v in saved.items():
+            os.environ.pop(k, None) if v is None else os.environ.__setitem__(k, v)
+    assert sorted(os.listdir(target.parent)) == ["lidarcal-packages"] and (target / "keep.txt").read_text() == "old"
+
+
+@pytest.mark.parametrize("system", ["windows", "macos", "linux"])
+def test_find_python_per_platform(system, tmp_path, monkeypatch):
+    """sys.executable is the QGIS program; the real interpreter is found where each installer puts
+    it (OSGeo4W: python3.exe/python.exe under sys.prefix; macOS: QGIS.app/Contents/MacOS/bin/python3;
+    Linux: <prefix>/bin/python3.X), and one of another Python version is skipped."""
+    from qgis_plugin import deps
+    real = os.path.realpath("/usr/bin/python3")
+    ver = "%d.%d" % sys.version_info[:2]
+
+    def link(path):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        os.symlink(real, path)
+        return str(path)
+
+    def other_version(path):  # answers like another Python would
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text("#!/bin/sh\necho '3.9.18 (main, Jan 1 2024)'\n")
+        path.chmod(0o755)
+        return str(path)
+
+    if system == "windows":
+        prefix = tmp_path / "OSGeo4W" / "apps" / "Python39"
+        other_version(prefix / "python3.exe")
+        want = link(prefix / "python.exe")
+        monkeypatch.setattr(deps.os, "name", "nt")
+        exe = tmp_path / "OSGeo4W" / "bin" / "qgis-ltr-bin.exe"
+    elif system == "macos":
+        macos = tmp_path / "QGIS.app" / "Contents" / "MacOS"
+        want = link(macos / "bin" / "python3")
+        prefix = tmp_path / "QGIS.app" / "Contents" / "Frameworks"
+        monkeypatch.setattr(deps.sys, "platform", "darwin")
+        exe = macos / "QGIS"
+    else:
+        prefix = tmp_path / "usr"
+        other_version(prefix / "bin" / ("python" + ver))
+        want = link(prefix / "bin" / "python3")
+        exe = prefix / "bin" / "qgis.bin"
+    exe.parent.mkdir(parents=True, exist_ok=True)
+    exe.write_text("")
+    for name in ("prefix", "exec_prefix", "base_prefix"):
+        monkeypatch.setattr(deps.sys, name, str(prefix))
+    monkeypatch.setattr(deps.sys, "executable", str(exe))
+    assert deps.find_python() == want
+
+
+def test_installer_cancel_and_pip_errors_leave_the_folder_as_it_was(tmp_path, monkeypatch):
+    """Cancel stops pip at its next output line; pip's own error (an unknown version) is reported
+    with pip's last ERROR line; neither touches the existing folder nor leaves a temporary one."""
+    from qgis_plugin import deps
+    py = deps.find_python()
+    target = tmp_path / "python" / "lidarcal-packages"
+    target.mkdir(parents=True)
+    (target / "keep.txt").write_text("old")
+    for k, v in {"PIP_INDEX_URL": "http://127.0.0.1:9/simple", "PIP_RETRIES": "0", "PIP_TIMEOUT": "2",
+                 "PIP_NO_CACHE_DIR": "1"}.items():
+        monkeypatch.setenv(k, v)
+    seen = []
+    with pytest.raises(deps.DependencyError, match="cancelled by the user; nothing was changed"):
+        deps.install(target=str(target), python=py, cancel=lambda: True, log=seen.append)
+    assert seen  # pip had started
+    wheels = tmp_path / "wheels"
+    wheels.mkdir()
+    monkeypatch.setenv("PIP_NO_INDEX", "1")
+    with pytest.raises(deps.DependencyError, match="holds no wheel of laspy==2.5.4 / lazrs==0.6.2"):
+        deps.install(target=str(target), python=py, find_links=str(wheels))
+    assert sorted(os.listdir(target.parent)) == ["lidarcal-packages"] and (target / "keep.txt").read_text() == "old"
+
+
+def test_every_output_file_is_written_through_base_write_output():
+    """One place for output checks: algorithms call writers (save, write_las, ...) only inside
+    ``self.write_output(path, writer, ...)`` (algorithms/base.py)."""
+    import ast
+    writers = {"save", "save_png", "write_las", "write", "write_class_raster", "write_corrected_strip", "tpu_file"}
+    bad = []
+    for path in sorted((REPO / "qgis_plugin" / "algorithms").glob("*.py")):
+        tree = ast.parse(path.read_text())
+        parents = {c: n for n in ast.walk(tree) for c in ast.iter_child_nodes(n)}
+        for node in ast.walk(tree):
+            if not isinstance(node, ast.Call):
+                continue
+            name = getattr(node.func, "attr", getattr(node.func, "id", None))
+            if name in writers:
+                inside, up = False, parents.get(node)
+                while up is not None and not inside:  # an argument of write_output, or write_output itself
+                    inside = ((isinstance(up, ast.Call) and getattr(up.func, "attr", None) == "write_output") or
+                              (isinstance(up, ast.FunctionDef) and up.name == "write_output"))
+                    up = parents.get(up)
+                if not inside:
+                    bad.append("%s:%d %s" % (path.name, node.lineno, name))
+            elif isinstance(node.func, ast.Attribute) and node.func.attr == "write_output":
+                for arg in node.args[1:2]:  # the writer passed by reference
+                    if isinstance(arg, ast.Attribute) and arg.attr not in writers:
+                        bad.append("%s:%d unknown writer %s" % (path.name, node.lineno, arg.attr))
+    assert not bad, bad
+
+
+def test_warnings_use_push_warning_not_report_error():
+    from qgis.core import QgsProcessingFeedback
+    from qgis_plugin.algorithms import base
+    seen = []
+
+    class FB(QgsProcessingFeedback):
+        def pushWarning(self, m):  # noqa: N802
+            seen.append(("warning", m))
+
+        def reportError(self, m, fatalError=False):  # noqa: N802
+            seen.append(("error", m))
+
+    base.warn(FB(), "dY/dw correlated")
+    assert seen == [("warning", "dY/dw correlated")]
+    src = "".join(p.read_text() for p in (REPO / "qgis_plugin" / "algorithms").glob("*.py"))
+    assert "reportError(" not in src
 
 
 # -- synthetic data (known answers, no simulator needed) ------------------------------------------
@@ -545,6 +713,43 @@ def workflow(plugin, small_mission, tmp_path_factory):
     dlg.close()
 
 
+def test_dialog_install_button_runs_the_installer_algorithm(plugin, monkeypatch, tmp_path):
+    """The Data page shows what is missing; the button runs lidarcal:install_dependencies as a task
+    (progress bar, Cancel, log), which calls deps.install with the profile folder; a failure is one
+    line in the log. (The real pip run is tested through qgis_process, tests/test_qgis_process.py.)"""
+    from qgis_plugin import deps
+    from qgis_plugin.dialog import WorkflowDialog
+    real = deps.missing
+    monkeypatch.setattr(deps, "missing", lambda names: [n for n in names if n in ("laspy", "lazrs")] or real(names))
+    calls = []
+
+    def fake_install(**kw):
+        calls.append(kw)
+        kw["progress"](0.5, "Collecting laspy==2.5.4")
+        if len(calls) == 2:
+            raise deps.DependencyError("pip could not download laspy==2.5.4 (no network ...)")
+        return {"target": kw["target"], "python": "/usr/bin/python3", "pins": list(deps.PINS),
+                "versions": {"numpy": "1.24.2", "scipy": "1.10.1", "gdal": "3.6.2", "pyproj": "3.4.1",
+                             "laspy": "2.5.4"}}
+
+    monkeypatch.setattr(deps, "install", fake_install)
+    dlg = WorkflowDialog(None)
+    assert dlg.refresh_deps() == ["laspy", "lazrs"]
+    assert "missing: laspy, lazrs" in dlg.deps_status.text() and dlg.install_btn.isEnabled()
+    done = []
+    dlg.step_finished.connect(lambda a, ok: done.append((a, ok)))
+    assert dlg.run_install() is not None
+    assert qgis_harness.wait_for(lambda: done, timeout=60)
+    assert done == [("lidarcal:install_dependencies", True)], dlg.log.toPlainText()
+    assert calls[0]["target"] == deps.packages_dir() and calls[0]["find_links"] is None
+    assert "installed laspy==2.5.4,lazrs==0.6.2 into %s" % deps.packages_dir() in dlg.log.toPlainText()
+    assert dlg.run_install() is not None
+    assert qgis_harness.wait_for(lambda: len(done) == 2, timeout=60)
+    assert done[1] == ("lidarcal:install_dependencies", False)
+    assert "no network" in dlg.log.toPlainText()
+    dlg.close()
+
+
 def test_dialog_simulate_button_fills_the_data_page(plugin, tmp_path):
     from qgis_plugin.dialog import WorkflowDialog
     dlg = WorkflowDialog(None)
@@ -758,12 +963,12 @@ def test_plugin_loads_without_its_packages_and_says_how_to_install_them(plugin_z
     res = _check(profile, tmp_path, "--block", "laspy,lazrs")
     assert res["loaded"] and res["started"] and len(res["algorithms"]) == len(EXPECTED)
     assert res["simulate"] is None
-    assert 'python3 -m pip install --user "laspy[lazrs]>=2"' in res["error"]
+    assert "Install missing packages" in res["error"] and "pip install --no-deps" in res["error"]
     assert "Traceback" not in res["error"]
     # not even numpy: the plugin still loads (the engine is imported only inside a run)
     res = _check(profile, tmp_path, "--block", "numpy,scipy,pyproj,laspy,lazrs,matplotlib")
     assert res["loaded"] and res["started"] and len(res["algorithms"]) == len(EXPECTED)
-    assert 'pip install --user "numpy" "scipy" "pyproj" "laspy[lazrs]>=2"' in res["error"]
+    assert "numpy, scipy, pyproj, laspy, lazrs" in res["error"] and "python3-numpy python3-scipy" in res["error"]
 
 
 # -- real samples ----------------------------------------------------------------------------

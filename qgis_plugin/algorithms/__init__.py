@@ -4,12 +4,14 @@ from .classify import AccuracyAssessment, MaximumLikelihood
 from .intensity import CorrectIntensity
 from .quality import StripQualityReport
 from .rasters import MakeDsm, MakeIntensity
+from .setup import InstallDependencies
 from .simulate import SimulateMission
 from .tpu import PropagatedUncertainty
 from .trajectory import RebuildTrajectory
 
 ALGORITHMS = [SimulateMission, RebuildTrajectory, CalibrateStrips, ApplyCalibration, StripQualityReport,
-              CorrectIntensity, PropagatedUncertainty, MakeDsm, MakeIntensity, MaximumLikelihood, AccuracyAssessment]
+              CorrectIntensity, PropagatedUncertainty, MakeDsm, MakeIntensity, MaximumLikelihood, AccuracyAssessment,
+              InstallDependencies]
 
 
 def all_algorithms():

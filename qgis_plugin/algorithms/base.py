@@ -9,10 +9,11 @@ import os
 
 from qgis.PyQt.QtCore import QCoreApplication
 from qgis.PyQt.QtGui import QIcon
-from qgis.core import (QgsProcessing, QgsProcessingAlgorithm, QgsProcessingContext, QgsProcessingException,
+from qgis.core import (QgsProcessingAlgorithm, QgsProcessingContext, QgsProcessingException,
                        QgsProcessingParameterFile, QgsProcessingParameterMultipleLayers,
                        QgsProcessingUtils)
 
+from .. import compat
 from .. import engine as bridge
 from ..styles import StylePostProcessor
 
@@ -27,6 +28,19 @@ CALIB_FILTER = "Calibration result (*.json)"
 
 def tr(text):
     return QCoreApplication.translate("lidarcal", text)
+
+
+def warn(feedback, message):
+    """A warning as QGIS users expect it: ``pushWarning`` (QGIS >= 3.16, so every supported
+    version; shown as ``WARNING:`` by qgis_process and in orange in the Processing log), else
+    ``pushInfo`` with a ``Warning:`` prefix. Never ``reportError`` (qgis_process prints it as ERROR:).
+    """
+    if feedback is None:
+        return
+    if hasattr(feedback, "pushWarning"):
+        feedback.pushWarning(message)
+    else:  # pragma: no cover - QGIS < 3.16
+        feedback.pushInfo("Warning: " + message)
 
 
 class LidarcalAlgorithm(QgsProcessingAlgorithm):
@@ -61,7 +75,7 @@ class LidarcalAlgorithm(QgsProcessingAlgorithm):
 
     def flags(self):
         # the engine is thread-safe per call; Processing may run it in a background task
-        return super().flags() & ~QgsProcessingAlgorithm.FlagNoThreading
+        return super().flags() & ~compat.NO_THREADING
 
     # -- running -------------------------------------------------------------------------------
     def processAlgorithm(self, parameters, context, feedback):
@@ -76,14 +90,14 @@ class LidarcalAlgorithm(QgsProcessingAlgorithm):
 
     # -- parameter helpers ---------------------------------------------------------------------
     def add_strips(self, name="STRIPS", description="LAS/LAZ strips", optional=False):
-        p = QgsProcessingParameterMultipleLayers(name, tr(description), QgsProcessing.TypeFile,
+        p = QgsProcessingParameterMultipleLayers(name, tr(description), compat.SOURCE_FILE,
                                                  optional=optional)
         p.setHelp(tr("One or more LAS/LAZ files (" + LAS_FILTER + "). A file holding several "
                      "point source ids is split into one strip per id."))
         self.addParameter(p)
 
     def add_file(self, name, description, file_filter, optional=False, extension=None):
-        p = QgsProcessingParameterFile(name, tr(description), QgsProcessingParameterFile.File,
+        p = QgsProcessingParameterFile(name, tr(description), compat.FILE,
                                        extension or "", optional=optional, fileFilter=file_filter)
         self.addParameter(p)
         return p
@@ -114,6 +128,15 @@ class LidarcalAlgorithm(QgsProcessingAlgorithm):
         return path
 
     # -- outputs -------------------------------------------------------------------------------
+    def write_output(self, path, write, *args, **kwargs):
+        """Every output file of the algorithms is written here: ``write(path, *args, **kwargs)``.
+
+        The one place where output checks (no overwriting an input, a temporary name renamed
+        when complete) hook in; returns ``path``.
+        """
+        write(path, *args, **kwargs)
+        return path
+
     @staticmethod
     def load_on_completion(context, path, layer_name, output_name, style=None, vector=False):
         """Ask Processing to add ``path`` to the project when the run ends, styled by ``style``."""

@@ -4,6 +4,7 @@ import os
 from qgis.core import (QgsProcessingOutputMultipleLayers, QgsProcessingParameterFileDestination,
                        QgsProcessingParameterFolderDestination, QgsProcessingParameterNumber)
 
+from .. import compat
 from .. import engine as bridge
 from .base import LidarcalAlgorithm, TRAJ_FILTER, tr
 
@@ -42,7 +43,7 @@ class CorrectIntensity(LidarcalAlgorithm):
         self.add_strips()
         self.add_file("TRAJECTORY", "Trajectory (SBET or text)", TRAJ_FILTER)
         for name, label, _kw, default, lo, hi in OPTIONS:
-            self.addParameter(QgsProcessingParameterNumber(name, tr(label), QgsProcessingParameterNumber.Double,
+            self.addParameter(QgsProcessingParameterNumber(name, tr(label), compat.DOUBLE,
                                                            default, minValue=lo, maxValue=hi))
         self.addParameter(QgsProcessingParameterFolderDestination("OUTPUT", tr("Output folder")))
         self.addParameter(QgsProcessingParameterFileDestination("REPORT", tr("Correction report"),
@@ -75,7 +76,7 @@ class CorrectIntensity(LidarcalAlgorithm):
                                            **options)
             stem = os.path.splitext(os.path.basename(path))[0]
             dst = os.path.join(out_dir, stem + "_icorr.laz")
-            radiometry.write_corrected_strip(dst, strip, res)
+            self.write_output(dst, radiometry.write_corrected_strip, strip, res)
             outs.append(dst)
             s = res.summary()
             rows.append([stem, s["points"], s["reference_range_m"], s["extinction_per_km"], s["n_clipped"],
@@ -88,6 +89,6 @@ class CorrectIntensity(LidarcalAlgorithm):
             rep = bridge.engine("report").Report("Intensity correction")
             rep.table(rows, ["strip", "points", "R_ref (m)", "extinction (1/km)", "clipped", "no normal"],
                       caption="Per-strip correction (Habib Eq. 35-36)")
-            rep.save(report_path)
+            self.write_output(report_path, rep.save)
             result["REPORT"] = report_path
         return result

@@ -20,9 +20,10 @@ from qgis.core import (QgsProcessingException, QgsProcessingOutputNumber, QgsPro
                        QgsProcessingParameterFileDestination, QgsProcessingParameterNumber,
                        QgsProcessingParameterString)
 
+from .. import compat
 from .. import engine as bridge
 from ..deps import LazyModule
-from .base import CALIB_FILTER, CONTROL_FILTER, LidarcalAlgorithm, TRAJ_FILTER, tr
+from .base import CALIB_FILTER, CONTROL_FILTER, LidarcalAlgorithm, TRAJ_FILTER, tr, warn
 
 np = LazyModule("numpy")  # imported on first use, never at plugin load
 
@@ -58,7 +59,11 @@ def overlap_quality(alg, strips, traj, ctrl, cal, pairs_text, max_distance, max_
     if cal:
         calib = bridge.engine("calibration")
         result = calib.CalibrationResult.load(cal)
-        states.append(("after", [calib.apply_calibration(s, traj, result)[0] for s in strips]))
+        after = []
+        for s in strips:
+            cancel.check()
+            after.append(calib.apply_calibration(s, traj, result)[0])
+        states.append(("after", after))
     n = len(strips)
     if pairs_text.lower() == "auto":
         todo = [(i, j) for i in range(n) for j in range(i + 1, n)
@@ -128,9 +133,9 @@ class StripQualityReport(LidarcalAlgorithm):
         self.add_file("CALIBRATION", "Calibration result (before/after)", CALIB_FILTER, optional=True)
         self.addParameter(QgsProcessingParameterString("PAIRS", tr("Strip pairs"), defaultValue="auto"))
         self.addParameter(QgsProcessingParameterNumber("MAX_DISTANCE", tr("Point-patch distance threshold (m)"),
-                                                       QgsProcessingParameterNumber.Double, 1.5, minValue=0.01))
+                                                       compat.DOUBLE, 1.5, minValue=0.01))
         self.addParameter(QgsProcessingParameterNumber("MAX_POINTS", tr("Points per pair (ICPatch)"),
-                                                       QgsProcessingParameterNumber.Integer, 20000, minValue=100))
+                                                       compat.INTEGER, 20000, minValue=100))
         self.addParameter(QgsProcessingParameterBoolean("PROFILE", tr("Profile across a building (Figure 4)"),
                                                         defaultValue=True))
         self.addParameter(QgsProcessingParameterFileDestination("OUTPUT", tr("Quality report"),
@@ -172,7 +177,7 @@ class StripQualityReport(LidarcalAlgorithm):
             feedback.pushInfo(tr("lidarcal.quality.assess_quality is not available: simple overlap statistics"))
             control = bridge.engine("io.control").read_control(ctrl) if ctrl else None
             page, res = overlap_quality(self, strips, traj, control, cal, pairs, maxd, maxp, feedback)
-            page.save(out)
+            self.write_output(out, page.save)
             return dict(res, OUTPUT=out)
         result = quality.assess_quality(
             strips, traj, control=ctrl, calibration=cal, pairs=pairs,
@@ -181,11 +186,11 @@ class StripQualityReport(LidarcalAlgorithm):
             icpatch={"max_distance": maxd, "max_points": maxp})
         page = bridge.engine("report").Report("Strip quality: relative and absolute accuracy")
         result.report(page)
-        page.save(out)
+        self.write_output(out, page.save)
         res = dict(summary(result), OUTPUT=out)
         js = self.parameterAsFileOutput(parameters, "JSON", context)
         if js:
-            result.save(js)
+            self.write_output(js, result.save)
             res["JSON"] = js
         for p in result.pairs:
             for state in ("before", "after"):
@@ -194,5 +199,5 @@ class StripQualityReport(LidarcalAlgorithm):
                     feedback.pushInfo("pair %s %s: RMS %.3f m -> %.3f m after ICPatch (%d pairs)"
                                       % (p["pair"], state, t.rms_before, t.rms_after, t.n))
         for w in result.warnings:
-            feedback.reportError(w, fatalError=False)
+            warn(feedback, w)
         return res

@@ -8,6 +8,7 @@ from qgis.core import (QgsProcessingOutputMultipleLayers, QgsProcessingOutputNum
                        QgsProcessingParameterFileDestination, QgsProcessingParameterFolderDestination,
                        QgsProcessingParameterCrs, QgsProcessingParameterNumber)
 
+from .. import compat
 from .. import engine as bridge
 from ..deps import LazyModule
 from .base import LidarcalAlgorithm, TRAJ_FILTER, tr
@@ -51,7 +52,7 @@ class PropagatedUncertainty(LidarcalAlgorithm):
         self.addParameter(QgsProcessingParameterCrs("CRS", tr("CRS of the points when the LAS has none"),
                                                     optional=True))
         for name, label, _keys, _f, default in SIGMAS:
-            self.addParameter(QgsProcessingParameterNumber(name, tr(label), QgsProcessingParameterNumber.Double,
+            self.addParameter(QgsProcessingParameterNumber(name, tr(label), compat.DOUBLE,
                                                            default, minValue=0.0))
         self.addParameter(QgsProcessingParameterFolderDestination("OUTPUT", tr("Output folder")))
         self.addParameter(QgsProcessingParameterFileDestination("REPORT", tr("TPU report"), "HTML files (*.html)",
@@ -89,8 +90,11 @@ class PropagatedUncertainty(LidarcalAlgorithm):
                 cancel.check()
                 stem = os.path.splitext(os.path.basename(path))[0]
                 dst = os.path.join(out_dir, stem + "_tpu.laz")
-                summary = tpu.tpu_file(path, dst, traj, unc_path, cancel=cancel, **extra,
-                                       progress=bridge.progress_for(feedback, i / len(paths), (i + 1) / len(paths)))
+                got = {}
+                self.write_output(dst, lambda p: got.update(summary=tpu.tpu_file(
+                    path, p, traj, unc_path, cancel=cancel, **extra,
+                    progress=bridge.progress_for(feedback, i / len(paths), (i + 1) / len(paths)))))
+                summary = got["summary"]
                 outs.append(dst)
                 rows.append([stem, summary["points"], summary["median_std_h"], summary["median_std_z"],
                              summary["p95_std_z"]])
@@ -113,6 +117,6 @@ class PropagatedUncertainty(LidarcalAlgorithm):
             rep.table([[k, v] for k, v in sorted(tpu.load_uncertainty(unc_path).items())] if not tmp else
                       [[k, v] for k, v in sorted(self.uncertainty(parameters, context).items())],
                       ["source", "σ"], caption="A-priori uncertainties")
-            rep.save(report_path)
+            self.write_output(report_path, rep.save)
             result["REPORT"] = report_path
         return result
