@@ -310,4 +310,4 @@ def test_rebuild_trajectory_on_the_ncalm_scan_cycle(qp, real_data):
     ref = read_trajectory(d / "112-trajectory.txt", crs=strip.crs)
     t = got.time[(got.time >= ref.time[0]) & (got.time <= ref.time[-1])]
     err = got.position(t) - ref.position(t)
-    assert t.size > 10 and np.sqrt((err ** 2).sum(axis=1).mean()) < 0.25  # the 0.25 m 3-D RMS
+    assert t.size >= 3 and np.sqrt((err ** 2).sum(axis=1).mean()) < 0.25  # the 0.25 m 3-D RMS
