@@ -26,15 +26,22 @@ $(STAMP): pyproject.toml Makefile
 demo: setup
 	$(VENV)/bin/lidarcal demo --out demo-out --preset bcit
 
+# Real PDAL 2.8.4 (docs/pdal.md): $LIDARCAL_SHARED/tools/pdal-env, else ../shared/tools/pdal-env;
+# without it the [pdal] tests skip, saying why.
+PDAL_ENV  := $(firstword $(wildcard $(LIDARCAL_SHARED)/tools/pdal-env) $(wildcard ../shared/tools/pdal-env))
+WITH_PDAL := if [ -n "$(PDAL_ENV)" ] && pdal_env="$$(bash $(PDAL_ENV))" && [ -n "$$pdal_env" ]; then \
+	  eval "$$pdal_env"; echo "real PDAL: $$(command -v pdal)"; \
+	else echo "no real PDAL ($(or $(PDAL_ENV),no shared/tools/pdal-env)): the [pdal] tests skip"; fi
+
 test: setup
-	@QT_QPA_PLATFORM=offscreen $(PY) -m pytest -q tests; rc=$$?; \
+	@$(WITH_PDAL); QT_QPA_PLATFORM=offscreen $(PY) -m pytest -q tests; rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "make test: pytest collected no tests (exit 5): failing"; fi; exit $$rc
 
 test-fast: setup
 	QT_QPA_PLATFORM=offscreen $(PY) -m pytest -q -m "not bcit" tests
 
 bench: setup
-	@for b in benchmarks/*.py; do echo "== $$b"; $(PY) $$b || exit 1; done
+	@$(WITH_PDAL); for b in benchmarks/*.py; do echo "== $$b"; $(PY) $$b || exit 1; done
 
 plugin: setup
 	$(PY) qgis_plugin/build_zip.py

@@ -167,16 +167,20 @@ def test_intensity_matches_engine_per_strip(flight):
 
 # ---------------------------------------------------------------- covariance: engine equivalence
 def test_covariance_matches_point_tpu_and_set_ids(flight, tmp_path):
-    from lidarcal.csm.tpu import point_tpu
+    """TPU = point_tpu; CovarianceSetID and its table = the engine's group_covariances of the
+    stored values (as `lidarcal tpu --covariance-sets`), the table in CovarianceSets.to_dict form."""
+    from lidarcal.csm.precomputed import CovarianceSets, group_covariances
+    from lidarcal.csm.tpu import covariance_matrices, point_tpu
     from lidarcal.trajectory import read_trajectory
 
     unc = {"sensor_x": 0.05, "sensor_y": 0.05, "sensor_z": 0.08, "range": 0.02, "roll": 1e-4,
            "pitch": 1e-4, "yaw": 2e-4}
-    extra = {"TpuStdX": np.float32, "TpuStdZ": np.float64, "TpuCovXY": np.float32, "CovarianceSetId": np.uint32}
+    extra = {"TpuStdX": np.float32, "TpuStdY": np.float32, "TpuStdZ": np.float64, "TpuCovXY": np.float32,
+             "CovarianceSetID": np.uint32}
     ins = _ins(flight / "line.laz", extra)
     mod, fn = _load("covariance")
     outs, md = call_stage(fn, mod, ins, {"trajectory": str(flight / "traj.csv"), "uncertainty": unc,
-                                         "set_precision": 0.01, "sets_output": str(tmp_path / "sets.json")},
+                                         "set_step": 0.1, "sets_output": str(tmp_path / "sets_#.json")},
                           _srs(), strict=True)
     assert {k: v.dtype for k, v in outs.items()} == {k: np.dtype(v) for k, v in extra.items()}
     strip = read_las(flight / "line.laz")
@@ -184,23 +188,20 @@ def test_covariance_matches_point_tpu_and_set_ids(flight, tmp_path):
     ref = point_tpu(strip.xyz, strip.gps_time, traj, unc)
     assert np.allclose(outs["TpuStdZ"], ref["std_z"], rtol=1e-12)
     assert np.allclose(outs["TpuStdX"], ref["std_x"], rtol=1e-6)
-    ids = outs["CovarianceSetId"]
-    assert ids.min() == 1 and ids[0] == 1
-    key = np.round(np.column_stack([ref[k] / 0.01 for k in ("std_x", "std_y", "std_z")]
-                                   + [ref[k] / 1e-4 for k in ("cov_xy", "cov_xz", "cov_yz")]))
-    same = (key[:, None, :] == key[None, :, :]).all(axis=2)[:300, :300]
-    assert np.array_equal(same, (ids[:300, None] == ids[None, :300]))   # one id <=> one rounded matrix
-    assert 1 < ids.max() < len(ids)
-    # the look-up table (NGA Appendix B): each set's matrix is within the rounding of its points'
-    sets = json.loads((tmp_path / "sets.json").read_text())["sets"]
-    assert [s["id"] for s in sets] == list(range(1, ids.max() + 1))
-    assert sum(s["points"] for s in sets) == len(ids)
-    table = np.array([s["covariance"] for s in sets])
-    assert np.all(np.abs(np.sqrt(table[ids - 1, 2, 2]) - ref["std_z"]) <= 0.01)
-    assert json.loads(md["value"])["covariance_sets"] == ids.max()
+    stored = dict(ref, std_x=outs["TpuStdX"].astype(float), std_y=outs["TpuStdY"].astype(float),
+                  cov_xy=outs["TpuCovXY"].astype(float))
+    want_ids, want_set_ids, want_cov = group_covariances(covariance_matrices(stored), rel_step=0.1)
+    ids = outs["CovarianceSetID"]
+    assert np.array_equal(ids, want_ids) and 1 < ids.max() < len(ids)
+    sets = CovarianceSets.from_dict(json.loads((tmp_path / "sets_1.json").read_text()))   # '#' = call 1
+    assert np.array_equal(sets.ids, want_set_ids) and np.allclose(sets.cov, want_cov, rtol=1e-12)
+    assert json.loads(md["value"])["covariance_sets"] == want_set_ids.size
     with pytest.raises(StageError, match="declare the dimensions"):
         call_stage(fn, mod, _ins(flight / "line.laz"), {"trajectory": str(flight / "traj.csv"),
                                                         "uncertainty": unc}, _srs())
+    with pytest.raises(StageError, match="not CovarianceSetId"):
+        call_stage(fn, mod, _ins(flight / "line.laz", {"CovarianceSetId": np.uint32}),
+                   {"trajectory": str(flight / "traj.csv"), "uncertainty": unc}, _srs())
 
 
 # ---------------------------------------------------------------- bad pdalargs

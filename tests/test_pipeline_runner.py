@@ -79,8 +79,12 @@ def test_tags_inputs_and_errors():
 
 
 def test_glob_expands_into_readers(tmp_path, two_clouds):
+    import glob
+
     st = parse_pipeline([str(tmp_path / "*.laz"), {"type": "filters.merge"}])
-    assert [Path(s.options["filename"]).name for s in st[:2]] == ["a.laz", "b.laz"]
+    # directory order, not sorted: PDAL 2.8's glob does not sort either
+    assert [s.options["filename"] for s in st[:2]] == glob.glob(str(tmp_path / "*.laz"))
+    assert {Path(s.options["filename"]).name for s in st[:2]} == {"a.laz", "b.laz"}
     assert len(st[2].inputs) == 2
 
 
@@ -161,7 +165,9 @@ def test_writer_scale_offset_auto_and_per_view_files(tmp_path, two_clouds):
                                    "offset_x": "auto"}], backend="embedded")
     v1, v2 = laspy.read(str(tmp_path / "v1.las")), laspy.read(str(tmp_path / "v2.las"))
     assert set(np.unique(v1.point_source_id)) == {1} and set(np.unique(v2.point_source_id)) == {2}
-    assert v1.header.scales[0] == 0.001 and v1.header.offsets[0] == math.floor(np.min(v1.x))
+    src = laspy.read(str(a))
+    # PDAL's auto offset is the mid-range of the values written
+    assert v1.header.scales[0] == 0.001 and v1.header.offsets[0] == (np.min(src.x) + np.max(src.x)) / 2
 
 
 # ---------------------------------------------------------------- merge and range

@@ -51,6 +51,14 @@ def engine_cal(thin):
     return res, path
 
 
+def _glob_order(thin):
+    """The strips in the order readers.las globs them: directory order, as PDAL (unsorted)."""
+    import glob
+
+    names = [Path(p).name for p in glob.glob(thin["glob"])]
+    return [thin["strips"][[p.name for p in thin["paths"]].index(n)] for n in names]
+
+
 def _fast(tag):
     return [f"{tag}.pdalargs.{k}={v}" for k, v in FAST.items()]
 
@@ -68,9 +76,9 @@ def test_calibrate_pipeline_equals_engine(thin, engine_cal, tmp_path, backend):
     got = CalibrationResult.load(out)
     assert np.allclose(got.delta, ref.delta, rtol=1e-9, atol=1e-12)
     assert got.status == ref.status and got.sigma0 == pytest.approx(ref.sigma0, rel=1e-9)
-    # points pass through unchanged, all strips in one view
+    # points pass through unchanged, all strips in one view (in the glob's directory order)
     assert res.count == sum(s.n for s in thin["strips"])
-    assert np.array_equal(res.views[0]["X"], np.concatenate([s.xyz[:, 0] for s in thin["strips"]]))
+    assert np.array_equal(res.views[0]["X"], np.concatenate([s.xyz[:, 0] for s in _glob_order(thin)]))
     if backend == "pdal":
         return                      # PDAL's metadata document has its own layout
     md = res.metadata["calibrate"][0]
@@ -79,57 +87,60 @@ def test_calibrate_pipeline_equals_engine(thin, engine_cal, tmp_path, backend):
     assert {c["name"] for c in md["children"]} >= {"dX", "dX_sigma", "sigma0"}
 
 
+def _records(path):
+    """The LAS integer records X, Y, Z and the header scale/offset (what 'bit for bit' compares)."""
+    import laspy
+
+    las = laspy.read(str(path))
+    return np.column_stack([las.X, las.Y, las.Z]), las.header.scales, las.header.offsets
+
+
 @pytest.mark.parametrize("backend", BACKENDS)
-def test_apply_pipeline_equals_engine(thin, engine_cal, tmp_path, backend):
-    from lidarcal.calibration import apply_calibration
+def test_apply_pipeline_equals_lidarcal_apply(thin, engine_cal, tmp_path, backend):
+    """apply.json on each strip (one file in, one out: every header value forwarded) against
+    the `lidarcal apply` command: the same LAS records bit for bit."""
+    from lidarcal.cli import main
 
     ref, cal_path = engine_cal
-    run_pipeline(PIPES / "apply.json", [f"readers.las.filename={thin['glob']}",
-                                         f"reconstruct.pdalargs.trajectory={thin['sbet']}",
-                                         f"reconstruct.pdalargs.calibration={cal_path}",
-                                         f"corrected.filename={tmp_path / 'corrected_#.laz'}"], backend=backend, strict=True)
-    for i, strip in enumerate(thin["strips"], start=1):
-        xyz, _ = apply_calibration(strip, thin["traj"], ref)
-        write_las(tmp_path / f"ref{i}.laz", strip, xyz=xyz)             # what `lidarcal apply` writes
-        got, want = read_las(tmp_path / f"corrected_{i}.laz"), read_las(tmp_path / f"ref{i}.laz")
-        assert np.allclose(got.xyz, want.xyz, atol=1e-9), i
+    for i, (path, strip) in enumerate(zip(thin["paths"], thin["strips"]), start=1):
+        run_pipeline(PIPES / "apply.json", [f"readers.las.filename={path}",
+                                             f"reconstruct.pdalargs.trajectory={thin['sbet']}",
+                                             f"reconstruct.pdalargs.calibration={cal_path}",
+                                             f"corrected.filename={tmp_path / f'corrected_{i}.laz'}"],
+                     backend=backend, strict=True)
+        assert main(["apply", "--calibration", str(cal_path), "--trajectory", thin["sbet"], str(path),
+                     str(tmp_path / f"cmd_{i}.laz")]) == 0
+        got, want = read_las(tmp_path / f"corrected_{i}.laz"), read_las(tmp_path / f"cmd_{i}.laz")
+        (rg, sg, og), (rw, sw, ow) = _records(tmp_path / f"corrected_{i}.laz"), _records(tmp_path / f"cmd_{i}.laz")
+        assert np.array_equal(sg, sw) and np.array_equal(og, ow)
+        assert np.array_equal(rg, rw), i                                  # bit for bit
         assert np.abs(got.xyz - strip.xyz).max() > 0.01                 # something was corrected
         for k in ("intensity", "classification", "point_source_id", "scan_angle"):
             assert np.array_equal(got.dims[k], want.dims[k]), k
         assert np.array_equal(got.gps_time, want.gps_time)
-    # and with the `lidarcal apply` command itself, on the first strip
-    from lidarcal.cli import main
-
-    assert main(["apply", "--calibration", str(cal_path), "--trajectory", thin["sbet"], str(thin["paths"][0]),
-                 str(tmp_path / "cmd.laz")]) == 0
-    assert np.allclose(read_las(tmp_path / "corrected_1.laz").xyz, read_las(tmp_path / "cmd.laz").xyz, atol=1e-9)
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
-def test_intensity_pipeline_equals_engine(thin, tmp_path, backend):
-    from lidarcal.radiometry import correct_strip, write_corrected_strip
+def test_intensity_pipeline_equals_lidarcal_intensity(thin, tmp_path, backend):
+    """intensity.json on each strip against the `lidarcal intensity` command: Intensity and every
+    extra dimension bit for bit, coordinates unchanged."""
+    from lidarcal.cli import main
     from lidarcal.radiometry.strips import EXTRA_DIMS
 
-    run_pipeline(PIPES / "intensity.json", [f"readers.las.filename={thin['glob']}",
-                                             f"intensity.pdalargs.trajectory={thin['sbet']}",
-                                             f"corrected.filename={tmp_path / 'int_#.laz'}"], backend=backend, strict=True)
-    for i, strip in enumerate(thin["strips"], start=1):
-        write_corrected_strip(tmp_path / f"ref{i}.laz", strip, correct_strip(strip, thin["traj"]))
-        got, want = read_las(tmp_path / f"int_{i}.laz"), read_las(tmp_path / f"ref{i}.laz")
+    for i, (path, strip) in enumerate(zip(thin["paths"][:2], thin["strips"][:2]), start=1):
+        run_pipeline(PIPES / "intensity.json", [f"readers.las.filename={path}",
+                                                 f"intensity.pdalargs.trajectory={thin['sbet']}",
+                                                 f"corrected.filename={tmp_path / f'int_{i}.laz'}"],
+                     backend=backend, strict=True)
+        assert main(["intensity", str(path), str(tmp_path / f"cmd_{i}.laz"), "--trajectory", thin["sbet"],
+                     "--no-progress"]) == 0
+        got, want = read_las(tmp_path / f"int_{i}.laz"), read_las(tmp_path / f"cmd_{i}.laz")
         assert np.array_equal(got.dims["intensity"], want.dims["intensity"])
         assert not np.array_equal(got.dims["intensity"], strip.dims["intensity"])
         for k in EXTRA_DIMS:
             assert got.dims[k].dtype == want.dims[k].dtype, k
-            assert np.allclose(got.dims[k], want.dims[k], equal_nan=True), k
-        assert np.array_equal(got.xyz, strip.xyz)
-    # and with the `lidarcal intensity` command itself, on the first strip
-    from lidarcal.cli import main
-
-    assert main(["intensity", str(thin["paths"][0]), str(tmp_path / "cmd.laz"), "--trajectory", thin["sbet"],
-                 "--no-progress"]) == 0
-    got, cmd = read_las(tmp_path / "int_1.laz"), read_las(tmp_path / "cmd.laz")
-    assert np.array_equal(got.dims["intensity"], cmd.dims["intensity"])
-    assert np.array_equal(got.dims["intensity_corrected"], cmd.dims["intensity_corrected"])
+            assert np.array_equal(got.dims[k], want.dims[k], equal_nan=got.dims[k].dtype.kind == "f"), k
+        assert np.array_equal(_records(tmp_path / f"int_{i}.laz")[0], _records(path)[0])
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
@@ -162,22 +173,39 @@ def test_rasters_pipeline_equals_engine(thin, tmp_path, backend):
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
-def test_tpu_pipeline_equals_engine(thin, tmp_path, backend):
+def test_tpu_pipeline_equals_lidarcal_tpu(thin, tmp_path, backend):
+    """tpu.json (with sets_output) against `lidarcal tpu --covariance-sets`: the TPU dimensions
+    to 1e-12 (both float32: bit for bit), the same CovarianceSetID, and the table the stage wrote
+    is read back by the engine's read_sets."""
+    from lidarcal.cli import main
+    from lidarcal.csm.precomputed import read_sets
     from lidarcal.csm.tpu import point_tpu
 
     unc = {"sensor_x": 0.05, "sensor_y": 0.05, "sensor_z": 0.08, "range": 0.02, "roll": 5e-5,
            "pitch": 5e-5, "yaw": 1e-4, "scan_angle": 5e-5}
     (tmp_path / "unc.json").write_text(json.dumps(unc))
-    run_pipeline(PIPES / "tpu.json", [f"readers.las.filename={thin['glob']}",
+    path, strip = thin["paths"][0], thin["strips"][0]
+    out = tmp_path / "tpu.laz"
+    run_pipeline(PIPES / "tpu.json", [f"readers.las.filename={path}",
                                        f"covariance.pdalargs.trajectory={thin['sbet']}",
                                        f"covariance.pdalargs.uncertainty={tmp_path / 'unc.json'}",
-                                       f"tpu.filename={tmp_path / 'tpu_#.laz'}"], backend=backend, strict=True)
-    for i, strip in enumerate(thin["strips"], start=1):
-        got = read_las(tmp_path / f"tpu_{i}.laz")
-        ref = point_tpu(strip.xyz, strip.gps_time, thin["traj"], unc)
-        assert np.allclose(got.dims["TpuStdZ"], ref["std_z"].astype(np.float32))
-        assert np.allclose(got.dims["TpuCovXY"], ref["cov_xy"].astype(np.float32))
-        assert got.dims["CovarianceSetId"].dtype == np.uint32 and got.dims["CovarianceSetId"].min() == 1
+                                       f"covariance.pdalargs.sets_output={out}.covsets.json",
+                                       f"tpu.filename={out}"], backend=backend, strict=True)
+    assert main(["tpu", str(path), str(tmp_path / "cmd.laz"), "--trajectory", thin["sbet"], "--uncertainty",
+                 str(tmp_path / "unc.json"), "--covariance-sets"]) == 0
+    got, want = read_las(out), read_las(tmp_path / "cmd.laz")
+    ref = point_tpu(strip.xyz, strip.gps_time, thin["traj"], unc)
+    for k, key in (("TpuStdX", "std_x"), ("TpuStdY", "std_y"), ("TpuStdZ", "std_z"), ("TpuCovXY", "cov_xy"),
+                   ("TpuCovXZ", "cov_xz"), ("TpuCovYZ", "cov_yz")):
+        assert got.dims[k].dtype == want.dims[k].dtype == np.float32, k
+        assert np.allclose(got.dims[k], want.dims[k], rtol=1e-12, atol=0), k
+        assert np.allclose(got.dims[k], ref[key], rtol=1e-6), k
+    ids, sets = read_sets(out)
+    ids_cmd, sets_cmd = read_sets(tmp_path / "cmd.laz")
+    assert got.dims["CovarianceSetID"].dtype == np.uint32 and ids.min() == 1
+    assert np.array_equal(ids, ids_cmd)
+    assert np.array_equal(sets.ids, sets_cmd.ids)
+    assert np.allclose(sets.cov, sets_cmd.cov, rtol=1e-12, atol=0)
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
@@ -198,7 +226,7 @@ def test_full_chain_equals_engine_chain(thin, engine_cal, tmp_path, backend):
     assert {p: hashlib.sha256(p.read_bytes()).hexdigest() for p in thin["paths"]} == before   # inputs untouched
     assert np.allclose(CalibrationResult.load(tmp_path / "calibration.json").delta, ref.delta, rtol=1e-9, atol=1e-12)
     xyz, inten, inten_c = [], [], []
-    for s in thin["strips"]:
+    for s in _glob_order(thin):
         c, _ = apply_calibration(s, thin["traj"], ref)
         sc = Strip(xyz=c, gps_time=s.gps_time, dims=dict(s.dims), crs=s.crs, time_system=s.time_system, name=s.name)
         r = correct_strip(sc, thin["traj"])

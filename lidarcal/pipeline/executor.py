@@ -5,8 +5,9 @@ Scope, honestly: ``readers.las``, ``filters.merge``, ``filters.range``, ``filter
 is refused by name, and so is an option a stage here does not implement, with a message to
 install PDAL. It is a test harness and a PDAL-less fallback, not a second PDAL.
 
-Execution: every stage runs once (results are memoised), leaves (stages no one consumes) are
-run in file order. A filter gets the point views of all its inputs and, except
+Execution: every stage runs once (results are memoised). As in PDAL (``PipelineManager``),
+only the first leaf (stage no one consumes) runs, with a warning when there are several:
+chain writers (a writer passes its points on) to get several outputs. A filter gets the point views of all its inputs and, except
 ``filters.merge``, processes each view separately, as PDAL does. Stages never modify the views
 they are given, so a stage feeding two consumers hands both the same points.
 """
@@ -73,6 +74,11 @@ def run_embedded(nodes: list, base_dirs=(), progress=None, cancel=None, strict=F
     check_supported(stages)
     consumed = {id(i) for s in stages for i in s.inputs}
     leaves = [s for s in stages if id(s) not in consumed]
+    if len(leaves) > 1:                  # PDAL PipelineManager: only the first leaf runs
+        log.warning("Pipeline has multiple leaf nodes; only the first (%s) will be run, as PDAL "
+                    "does: chain the writers instead (a writer passes its points on)",
+                    leaves[0].tag or leaves[0].type)
+        leaves = leaves[:1]
     memo, metadata, outputs = {}, {}, []
     done = [0]
 

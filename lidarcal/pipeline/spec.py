@@ -197,7 +197,9 @@ def parse_pipeline(nodes: list) -> list:
             if specified:
                 raise InputError(f"JSON pipeline: inputs not permitted for reader '{filename}'")
             stype = stype or _infer_type(filename, True)
-            files = sorted(glob.glob(filename)) if glob.has_magic(filename) else []
+            # directory order, unsorted, as PDAL 2.8's FileUtils::glob (filters.merge order and
+            # writers.las '#' numbers follow it)
+            files = glob.glob(filename) if glob.has_magic(filename) else []
             for path in files or [filename]:
                 s = StageSpec(len(stages), stype, dict(options, filename=path), tag)
                 stages.append(s)

@@ -114,11 +114,14 @@ def write_las_views(views: list, options: dict) -> list:
     filename = str(options.get("filename", ""))
     if not filename:
         raise InputError("writers.las: no 'filename'; give the output .las/.laz path")
+    # as PDAL's LasWriter: a header value is forwarded only when every input view agrees on
+    # it, also when '#' writes one file per view
+    common = merge_views(views).header if views else {}
     if "#" in filename:
         for i, v in enumerate(views, start=1):
-            _write_one(v, dict(options, filename=filename.replace("#", str(i))))
+            _write_one(v, dict(options, filename=filename.replace("#", str(i))), common)
     else:
-        _write_one(merge_views(views) if len(views) != 1 else views[0], options)
+        _write_one(merge_views(views) if len(views) != 1 else views[0], options, common)
     return views
 
 
@@ -144,18 +147,19 @@ def _forward_set(value) -> set:
     return out
 
 
-def _write_one(view: PointView, options: dict) -> None:
+def _write_one(view: PointView, options: dict, common=None) -> None:
     import laspy
     import pyproj
 
     path = Path(options["filename"])
     fwd = _forward_set(options.get("forward"))
+    common = view.header if common is None else common
 
     def pick(name, default):
         if options.get(name) not in (None, ""):
             return options[name]
-        if name in fwd and name in view.header:
-            return view.header[name]
+        if name in fwd and name in common:
+            return common[name]
         return default
 
     fmt_id = int(pick("dataformat_id", 3))
@@ -170,7 +174,7 @@ def _write_one(view: PointView, options: dict) -> None:
         arr = xyz[a.upper()]
         lo, hi = (float(arr.min()), float(arr.max())) if n else (0.0, 0.0)
         off = pick(f"offset_{a}", 0.0)
-        off = float(np.floor(lo)) if str(off) == "auto" else float(off)
+        off = (lo + hi) / 2.0 if str(off) == "auto" else float(off)     # PDAL: the mid-range
         sc = pick(f"scale_{a}", 0.01)
         sc = _auto_scale(lo - off, hi - off) if str(sc) == "auto" else float(sc)
         if sc <= 0:

@@ -4,9 +4,10 @@ The contract is PDAL's ``filters.python`` (PDAL 2.6, python plugins 1.6):
 
 - the script (``script`` = file, or ``source`` = code) is loaded once per stage as a module
   named by ``module``; ``function`` names ``f(ins, outs)``;
-- before each call the module globals ``pdalargs`` (dict from the ``pdalargs`` JSON, ``{}``
-  when absent), ``schema``, ``metadata`` (the stage's input metadata) and ``spatialreference``
-  (WKT) are set;
+- before each call the module globals ``pdalargs`` (dict from the ``pdalargs`` JSON, None
+  when absent, as PDAL 2.8.4), ``schema``, ``metadata`` (the stage's input metadata) and
+  ``spatialreference`` (python plugins 1.6.7's ``{"srs": {"wkt", "compoundwkt", "json",
+  ...}}`` object, :func:`lidarcal.pipeline.stages.pdal_spatialreference`) are set;
 - ``ins`` maps every dimension of the point view (including the ones declared by
   ``add_dimension``, zero-filled) to a 1-D numpy array of that dimension's type;
 - the function fills ``outs`` with arrays of the same length; a boolean ``Mask`` array keeps
@@ -31,6 +32,7 @@ import numpy as np
 
 from ..errors import InputError, LidarcalError
 from . import dims as D
+from .stages import pdal_spatialreference
 from .view import PointView
 
 log = logging.getLogger(__name__)
@@ -44,9 +46,10 @@ class StageError(LidarcalError):
     """A filters.python function failed (raised, returned non-True, or broke the contract)."""
 
 
-def parse_pdalargs(value, where="filters.python") -> dict:
+def parse_pdalargs(value, where="filters.python"):
+    """The ``pdalargs`` global: a dict, or None when the stage has none (as PDAL 2.8.4)."""
     if value in (None, ""):
-        return {}
+        return None
     if isinstance(value, dict):
         return dict(value)
     try:
@@ -75,7 +78,7 @@ def load_module(script=None, source=None, module="anything", base_dirs=()) -> ty
     else:
         raise InputError("filters.python: give 'script' (a .py file) or 'source' (Python code)")
     mod = types.ModuleType(str(module or "anything"))
-    mod.__file__ = filename
+    mod.__file__ = mod.__name__      # as PDAL: the code is compiled under the module name
     try:
         exec(compile(code_text, filename, "exec"), mod.__dict__)
     except LidarcalError:
@@ -109,10 +112,10 @@ def call_stage(func, mod, ins: dict, pdalargs=None, srs="", metadata=None, stric
     """
     n = len(next(iter(ins.values()))) if ins else 0
     g = mod.__dict__
-    g["pdalargs"] = dict(pdalargs or {})
+    g["pdalargs"] = dict(pdalargs) if pdalargs is not None else None   # PDAL 2.8: None when absent
     g["schema"] = D.schema_of(ins)
     g["metadata"] = metadata if metadata is not None else {}
-    g["spatialreference"] = srs or ""
+    g["spatialreference"] = srs if isinstance(srs, dict) else pdal_spatialreference(srs or "")
     g.pop("out_metadata", None)
     before = {k: v.copy() for k, v in ins.items()} if strict else None
     outs = {}
@@ -138,6 +141,14 @@ def call_stage(func, mod, ins: dict, pdalargs=None, srs="", metadata=None, stric
                              f"declare it with \"add_dimension\": \"{k}=<type>\"")
         if arr.shape != (n,):
             raise StageError(f"filters.python {name}: '{k}' has shape {arr.shape}, expected ({n},)")
+        if not arr.flags.c_contiguous:
+            # PDAL's plugin copies the array's buffer ignoring its strides (a column of an
+            # (n, 3) array comes back interleaved): refuse it in strict mode, copy otherwise
+            if strict:
+                raise StageError(f"filters.python {name}: '{k}' is not a contiguous array (a column "
+                                 "of a 2-D array?); PDAL would read it wrongly: use np.ascontiguousarray")
+            log.warning("filters.python %s: '%s' is not contiguous; PDAL would read it wrongly", name, k)
+            arr = np.ascontiguousarray(arr)
         if arr.dtype != ins[k].dtype:
             if strict:
                 raise StageError(f"filters.python {name}: '{k}' is {arr.dtype}, the dimension is {ins[k].dtype}")
@@ -162,7 +173,7 @@ class PythonStage:
         fname = options["function"]
         self.func = getattr(self.mod, fname, None)
         if not callable(self.func):
-            raise InputError(f"filters.python: function '{fname}' not found in {self.mod.__file__}")
+            raise InputError(f"filters.python: function '{fname}' not found in {options.get('script') or 'the source'}")
         self.pdalargs = parse_pdalargs(options.get("pdalargs"))
         self.new_dims = parse_add_dimension(options.get("add_dimension"))
         self.metadata = []
