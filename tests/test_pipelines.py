@@ -287,3 +287,90 @@ def test_real_titan_tpu_pipeline_equals_lidarcal_tpu(real_data, tmp_path):
     for k in ("TpuStdX", "TpuStdY", "TpuStdZ", "TpuCovXY", "TpuCovXZ", "TpuCovYZ"):
         assert np.allclose(got.dims[k], want.dims[k], rtol=1e-5, atol=1e-9), k
     assert 0.01 < float(np.median(got.dims["TpuStdZ"])) < 1.0          # centimetre-to-decimetre TPU
+
+
+# ---------------------------------------------------------------- user-written pipelines, `pdal pipeline`
+def _pdal_pipeline(tmp_path, name, stages, *args):
+    """Run ``pdal pipeline`` (the command, not the bindings) on a user-written pipeline, with
+    PYTHONPATH set so that PDAL's embedded Python imports lidarcal (docs/pdal.md)."""
+    import os
+    import shutil
+    import subprocess
+
+    from lidarcal.pipeline.real_pdal import pythonpath_for_pdal
+
+    exe = shutil.which("pdal")
+    if PDAL_REASON or exe is None:
+        pytest.skip(f"real PDAL not available: {PDAL_REASON or 'no pdal command on PATH'}")
+    path = tmp_path / name
+    path.write_text(json.dumps({"pipeline": stages}, indent=1))
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (pythonpath_for_pdal(), env.get("PYTHONPATH")) if p)
+    run = subprocess.run([exe, "pipeline", str(path), *args], env=env, capture_output=True, text=True,
+                         timeout=600)
+    assert run.returncode == 0, run.stderr[-2000:]
+    return run
+
+
+def _stage(name, pdalargs, **extra):
+    from lidarcal.pipeline import stages_dir
+
+    return dict({"type": "filters.python", "script": str(stages_dir() / f"{name}.py"), "module": f"my_{name}",
+                 "function": name, "pdalargs": pdalargs}, **extra)
+
+
+def test_user_calibrate_pipeline_with_pdal_command_equals_lidarcal_calibrate(thin, engine_cal, tmp_path):
+    """readers.las glob -> filters.merge -> calibrate, run with `pdal pipeline`, gives the biases
+    of `lidarcal calibrate` (same options) to 1e-9 relative."""
+    from lidarcal.calibration import CalibrationResult
+    from lidarcal.cli import main
+
+    out = tmp_path / "calibration.json"
+    _pdal_pipeline(tmp_path, "cal.json", [
+        {"type": "readers.las", "filename": thin["glob"]}, {"type": "filters.merge"},
+        _stage("calibrate", dict({"trajectory": thin["sbet"], "output": str(out)}, **FAST))],
+        "--metadata", str(tmp_path / "md.json"))
+    opts = [a for k, v in FAST.items() for a in ("--option", f"{k}={v}")]
+    assert main(["calibrate", *map(str, thin["paths"]), "--trajectory", thin["sbet"], "--out",
+                 str(tmp_path / "cmd.json"), *opts]) == 0
+    got, cmd = CalibrationResult.load(out), CalibrationResult.load(tmp_path / "cmd.json")
+    assert np.allclose(got.delta, cmd.delta, rtol=1e-9, atol=1e-12)
+    assert np.allclose(got.delta, engine_cal[0].delta, rtol=1e-9, atol=1e-12)
+    assert got.status == cmd.status and got.sigma0 == pytest.approx(cmd.sigma0, rel=1e-9)
+    md = json.loads((tmp_path / "md.json").read_text())["stages"]["filters.python"]
+    assert md["children"]["dX"] == pytest.approx(cmd.delta[0], rel=1e-9)        # PDAL keeps the children
+    assert md["children"]["converged"] in ("true", "false")             # a valid JSON document
+
+
+def test_user_reconstruct_and_intensity_pipelines_with_pdal_command(thin, engine_cal, tmp_path):
+    """readers.las -> reconstruct -> writers.las and readers.las -> intensity -> writers.las, run
+    with `pdal pipeline`, give the files of `lidarcal apply` / `lidarcal intensity` bit for bit
+    (LAS records, Intensity and every extra dimension)."""
+    import laspy
+
+    from lidarcal.cli import main
+    from lidarcal.radiometry.strips import EXTRA_DIMS
+
+    _, cal_path = engine_cal
+    src = thin["paths"][1]
+    args = {"trajectory": thin["sbet"]}
+    writer = {"type": "writers.las", "forward": "all", "extra_dims": "all"}
+    _pdal_pipeline(tmp_path, "rec.json", [
+        {"type": "readers.las", "filename": str(src)},
+        _stage("reconstruct", dict(args, calibration=str(cal_path))),
+        dict(writer, filename=str(tmp_path / "rec.laz"))])
+    _pdal_pipeline(tmp_path, "int.json", [
+        {"type": "readers.las", "filename": str(src)},
+        _stage("intensity", args, add_dimension=[f"{k}={'uint16' if k == 'intensity_original' else 'uint8' if k == 'radiometric_flags' else 'float'}"
+                                                 for k in EXTRA_DIMS]),
+        dict(writer, filename=str(tmp_path / "int.laz"))])
+    assert main(["apply", "--calibration", str(cal_path), "--trajectory", thin["sbet"], str(src),
+                 str(tmp_path / "cmd_rec.laz")]) == 0
+    assert main(["intensity", str(src), str(tmp_path / "cmd_int.laz"), "--trajectory", thin["sbet"],
+                 "--no-progress"]) == 0
+    for mine, cmd in (("rec.laz", "cmd_rec.laz"), ("int.laz", "cmd_int.laz")):
+        a, b = laspy.read(str(tmp_path / mine)), laspy.read(str(tmp_path / cmd))
+        assert np.array_equal(a.header.scales, b.header.scales) and np.array_equal(a.header.offsets, b.header.offsets)
+        for dim in b.point_format.dimension_names:
+            assert np.ascontiguousarray(a[dim]).tobytes() == np.ascontiguousarray(b[dim]).tobytes(), (mine, dim)
+    assert np.abs(laspy.read(str(tmp_path / "rec.laz")).x - laspy.read(str(src)).x).max() > 0.01

@@ -43,3 +43,29 @@ def run_pdal(nodes: list):
     if isinstance(md, str):
         md = json.loads(md)
     return count, arrays, md
+
+
+def pythonpath_for_pdal() -> str:
+    """The PYTHONPATH entries the Python that PDAL embeds needs to import lidarcal's stages: the
+    folders holding ``lidarcal`` and ``pdal_filters`` and those of lidarcal's own dependencies
+    that it cannot import by itself (e.g. laspy/lazrs installed in a virtual environment whose
+    site-packages an embedded interpreter does not see). ``os.pathsep``-joined, in import order.
+    See docs/pdal.md."""
+    import os
+    import sys
+    from pathlib import Path
+
+    folders = []
+    for name in ("lidarcal", "pdal_filters", "laspy", "lazrs", "scipy", "pyproj", "numpy", "tqdm", "matplotlib"):
+        try:
+            mod = importlib.import_module(name)
+        except Exception:
+            continue
+        where = getattr(mod, "__file__", None) or next(iter(getattr(mod, "__path__", [])), None)
+        if not where:
+            continue
+        top = Path(where).resolve().parent if Path(where).name == "__init__.py" else Path(where).resolve()
+        folder = str(top.parent)
+        if folder not in folders and not folder.startswith(("/usr/lib/python3/", sys.base_prefix + "/lib/python")):
+            folders.append(folder)
+    return os.pathsep.join(folders)
