@@ -28,6 +28,11 @@ PDAL_TYPES = {
     "GpsTime": np.float64,
     "ScanChannel": np.uint8,
     "Red": np.uint16, "Green": np.uint16, "Blue": np.uint16, "Infrared": np.uint16,
+    # waveform packets (formats 4, 5, 9, 10; LAS 1.4 R15 Table 14): PDAL 2.8 does not read
+    # these formats; the embedded executor keeps the fields under these names
+    "WavePacketDescriptorIndex": np.uint8, "WaveformDataOffset": np.uint64,
+    "WaveformPacketSize": np.uint32, "ReturnPointWaveformLocation": np.float32,
+    "WaveformXt": np.float32, "WaveformYt": np.float32, "WaveformZt": np.float32,
 }
 
 #: laspy field name -> PDAL name (scan angle is handled apart: it is scaled by format)
@@ -40,6 +45,9 @@ LASPY_TO_PDAL = {
     "user_data": "UserData", "point_source_id": "PointSourceId",
     "gps_time": "GpsTime", "scanner_channel": "ScanChannel",
     "red": "Red", "green": "Green", "blue": "Blue", "nir": "Infrared",
+    "wavepacket_index": "WavePacketDescriptorIndex", "wavepacket_offset": "WaveformDataOffset",
+    "wavepacket_size": "WaveformPacketSize", "return_point_wave_location": "ReturnPointWaveformLocation",
+    "x_t": "WaveformXt", "y_t": "WaveformYt", "z_t": "WaveformZt",
 }
 PDAL_TO_LASPY = {v: k for k, v in LASPY_TO_PDAL.items()}
 

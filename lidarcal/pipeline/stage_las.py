@@ -60,10 +60,10 @@ def read_las_view(options: dict) -> PointView:
         raise InputError(f"readers.las: file '{path}' {what}; check the filename (or override it: "
                          "lidarcal pipeline run --set readers.las.filename=... / pdal pipeline "
                          "--readers.las.filename=...)")
-    try:
-        las = laspy.read(str(path))
-    except Exception as exc:  # laspy raises many types on corrupt files
-        raise InputError(f"readers.las: cannot read '{path}' as LAS/LAZ ({exc}); check the file") from None
+    if options.get("extra_dims") not in (None, ""):
+        raise InputError("readers.las: the 'extra_dims' option (reading undescribed extra bytes) is not "
+                         "supported by the embedded executor; install PDAL")
+    las, minor = _read_las(path)
     fmt = las.point_format
     arrays = {"X": np.asarray(las.x, dtype=np.float64), "Y": np.asarray(las.y, dtype=np.float64),
               "Z": np.asarray(las.z, dtype=np.float64)}
@@ -75,8 +75,25 @@ def read_las_view(options: dict) -> PointView:
             arrays["ScanAngleRank"] = (np.asarray(las[lname], np.float64) * D.SCAN_ANGLE_UNIT_NEW).astype(np.float32)
         elif lname == "scan_angle_rank":
             arrays["ScanAngleRank"] = np.asarray(las[lname]).astype(np.float32)
-    for ename in fmt.extra_dimension_names:
-        arrays[ename] = np.array(las[ename])
+    if fmt.id < 6 and "Classification" in arrays:
+        # PDAL 2.8: formats 0-5 carry the overlap flag as class 12 (LAS 1.4 R15 Table 17):
+        # read as Overlap = 1 with Classification 0, written back as class 12
+        overlap = arrays["Classification"] == 12
+        arrays["Classification"] = np.where(overlap, 0, arrays["Classification"]).astype(np.uint8)
+        arrays["Overlap"] = overlap.astype(np.uint8)
+    # extra bytes as PDAL 2.8's LasReader: described ones only in LAS 1.4 files (1.0-1.3: with
+    # use_eb_vlr), scaled ones as double (scale and offset applied), an array type as one
+    # dimension per element named name0, name1, ...; undescribed ("unregistered") bytes dropped
+    use_eb = minor >= 4 or _as_bool(options.get("use_eb_vlr"))
+    for dim in fmt.extra_dimensions:
+        if not use_eb or getattr(dim, "description", "") == "Un-registered ExtraBytes":
+            continue
+        arr = np.array(las[dim.name])
+        if arr.ndim == 2:
+            for i in range(arr.shape[1]):
+                arrays[f"{dim.name}{i}"] = np.ascontiguousarray(arr[:, i])
+        else:
+            arrays[dim.name] = arr
     if options.get("count") not in (None, ""):
         k = int(options["count"])
         arrays = {k2: v[:k] for k2, v in arrays.items()}
@@ -92,15 +109,61 @@ def read_las_view(options: dict) -> PointView:
         srs = crs.to_wkt() if crs is not None else _srs_option(options.get("default_srs"))
     h = las.header
     header = {
-        "major_version": int(h.version.major), "minor_version": int(h.version.minor),
+        "major_version": int(h.version.major), "minor_version": int(minor),
         "dataformat_id": int(fmt.id), "global_encoding": int(h.global_encoding.value),
         "filesource_id": int(h.file_source_id), "system_id": str(h.system_identifier),
         "software_id": str(h.generating_software),
         "scale_x": float(h.scales[0]), "scale_y": float(h.scales[1]), "scale_z": float(h.scales[2]),
         "offset_x": float(h.offsets[0]), "offset_y": float(h.offsets[1]), "offset_z": float(h.offsets[2]),
         "source": str(path),
+        "vlrs": _forwardable_vlrs(las),
     }
     return PointView(arrays, srs, header)
+
+
+#: VLRs PDAL's writers.las never forwards: it writes its own spatial reference and extra-bytes
+#: description, and the LAZ / COPC / other LASF_Spec records describe the input file itself
+_NOT_FORWARDED = ("LASF_Spec", "LASF_Projection", "liblas", "laszip encoded", "copc")
+
+
+def _forwardable_vlrs(las) -> tuple:
+    out = []
+    for v in list(las.header.vlrs) + list(getattr(las, "evlrs", None) or []):
+        if str(v.user_id).strip("\0") in _NOT_FORWARDED:
+            continue
+        data = getattr(v, "record_data", None)
+        if data is None:
+            data = v.record_data_bytes()
+        out.append((str(v.user_id), int(v.record_id), str(v.description), bytes(data)))
+    return tuple(out)
+
+
+def _as_bool(v) -> bool:
+    if isinstance(v, str):
+        return v.strip().lower() in ("1", "true", "yes", "on")
+    return bool(v)
+
+
+def _read_las(path: Path):
+    """(LasData, minor version). LAS 1.0 (which laspy does not read) has the 1.1 layout: it is
+    read as 1.1 from memory and reported as 1.0."""
+    import io
+
+    import laspy
+
+    try:
+        las = laspy.read(str(path))
+        return las, int(las.header.version.minor)
+    except Exception as exc:  # laspy raises many types on corrupt files
+        raw = path.read_bytes()
+        if raw[:4] == b"LASF" and raw[24:26] == b"\x01\x00":
+            try:
+                patched = bytearray(raw)
+                patched[25] = 1
+                return laspy.read(io.BytesIO(bytes(patched))), 0
+            except Exception:
+                pass
+        raise InputError(f"readers.las: cannot read '{path}' as LAS/LAZ ({exc}); check the file") from None
 
 
 def _auto_scale(lo, hi) -> float:
@@ -132,7 +195,9 @@ def _forward_set(value) -> set:
     out = set()
     for it in items:
         if it == "all":
-            out |= set(FORWARDABLE)
+            out |= set(FORWARDABLE) | {"vlr"}
+        elif it == "vlr":
+            out.add("vlr")
         elif it == "header":
             out |= {"major_version", "minor_version", "dataformat_id", "global_encoding",
                     "filesource_id", "system_id", "software_id"}
@@ -143,7 +208,7 @@ def _forward_set(value) -> set:
         elif it in FORWARDABLE:
             out.add(it)
         else:
-            raise InputError(f"writers.las: unknown forward item '{it}'; use all, header, scale, offset or a header field")
+            raise InputError(f"writers.las: unknown forward item '{it}'; use all, header, scale, offset, vlr or a header field")
     return out
 
 
@@ -164,6 +229,10 @@ def _write_one(view: PointView, options: dict, common=None) -> None:
 
     fmt_id = int(pick("dataformat_id", 3))
     minor = int(pick("minor_version", 4))
+    if minor < 1 and options.get("minor_version") in (None, ""):
+        minor = 4                         # PDAL does not write LAS 1.0: a forwarded 1.0 becomes 1.4
+    if minor < 1:
+        raise InputError("writers.las: minor_version must be 1 to 4 (PDAL does not write LAS 1.0)")
     if fmt_id >= 6 and minor < 4:
         raise InputError(f"writers.las: point format {fmt_id} needs LAS 1.4; set minor_version=4")
     header = laspy.LasHeader(point_format=fmt_id, version=f"1.{minor}")
@@ -186,7 +255,8 @@ def _write_one(view: PointView, options: dict, common=None) -> None:
         offsets.append(off)
     header.scales = np.array(scales)
     header.offsets = np.array(offsets)
-    header.global_encoding.value = int(pick("global_encoding", 0))
+    # PDAL writes the spatial reference of LAS 1.4 files as WKT and always sets the WKT bit
+    header.global_encoding.value = int(pick("global_encoding", 0)) | (0x10 if minor >= 4 else 0)
     header.file_source_id = int(pick("filesource_id", 0))
     header.system_identifier = str(pick("system_id", "PDAL"))[:32]
     header.generating_software = str(pick("software_id", "lidarcal embedded PDAL executor"))[:32]
@@ -201,9 +271,27 @@ def _write_one(view: PointView, options: dict, common=None) -> None:
             header.add_crs(pyproj.CRS.from_wkt(srs))
         except Exception as exc:
             log.warning("writers.las: could not store the spatial reference (%s)", exc)
+    evlrs = []
+    if "vlr" in fwd:                      # PDAL: a record too large for a VLR becomes an EVLR (1.4)
+        for user_id, record_id, description, data in common.get("vlrs", ()):
+            vlr = laspy.VLR(user_id=user_id, record_id=record_id, description=description, record_data=data)
+            if len(data) > 65535:
+                if minor < 4:
+                    log.warning("writers.las: VLR %s/%s too large for LAS 1.%d; not written", user_id, record_id, minor)
+                    continue
+                evlrs.append(vlr)
+            else:
+                header.vlrs.append(vlr)
     las = laspy.LasData(header)
+    if evlrs:
+        from laspy.vlrs.vlrlist import VLRList
+
+        las.evlrs = VLRList(evlrs)
     las.x, las.y, las.z = xyz["X"], xyz["Y"], xyz["Z"]
-    for pname, arr in view.arrays.items():
+    arrays = dict(view.arrays)
+    if header.point_format.id < 6 and "Overlap" in arrays and "Classification" in arrays:
+        arrays["Classification"] = np.where(arrays["Overlap"] != 0, 12, arrays["Classification"])
+    for pname, arr in arrays.items():
         lname = D.PDAL_TO_LASPY.get(pname)
         if lname and lname in std:
             las[lname] = arr.astype(las[lname].dtype) if hasattr(las[lname], "dtype") else arr
@@ -215,7 +303,7 @@ def _write_one(view: PointView, options: dict, common=None) -> None:
         elif pname in wanted_extra:
             las[pname] = arr.astype(wanted_extra[pname])
     with atomic_path(path) as tmp:
-        las.write(str(tmp))  # .laz extension -> compressed (laspy picks lazrs)
+        las.write(str(tmp), do_compress=path.suffix.lower() == ".laz")   # LAZ by extension (lazrs)
     log.info("writers.las: wrote %d points to %s", n, path)
 
 
