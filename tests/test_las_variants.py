@@ -41,7 +41,11 @@ VARIANTS = [
     ("1.4-f10-wave-eb", "1.4", 10, EB_ALL[3:], True, False),
     ("1.4-f6-unregistered", "1.4", 6, EB_ALL[:1], False, True),
     ("1.4-f1-unregistered", "1.4", 1, EB_ALL[:1], False, True),
+    ("1.4-f7-eb-registry-names", "1.4", 7, (("Time", "u8", None), ("nx", "f8", None), ("height", "f4", None)),
+     False, False),
 ]
+#: extra-bytes names PDAL's dimension registry renames (alternate names, any case)
+RENAMED = {"Time": "OffsetTime", "nx": "NormalX"}
 IDS = [v[0] for v in VARIANTS]
 
 
@@ -142,7 +146,8 @@ def _expected_names(name, version, extra, unregistered):
     out = {}
     for n, typ, _ in extra:
         count = int(typ[:-2]) if typ[:-2].isdigit() else 1
-        out.update({f"{n}{i}": (n, i) for i in range(count)} if count > 1 else {n: (n, None)})
+        pdal = RENAMED.get(n, n)
+        out.update({f"{pdal}{i}": (n, i) for i in range(count)} if count > 1 else {pdal: (n, None)})
     return out
 
 

@@ -114,3 +114,29 @@ def schema_of(arrays: dict) -> dict:
         kind = "floating" if dt.kind == "f" else ("signed" if dt.kind == "i" else "unsigned")
         dims.append({"name": name, "type": kind, "size": int(dt.itemsize)})
     return {"schema": {"dimensions": dims}}
+
+
+#: PDAL's dimension registry (names, and the alternate names that resolve to them): an
+#: extra-bytes dimension whose name matches one, ignoring case, takes the registered name
+#: (e.g. "Time" -> "OffsetTime", "nx" -> "NormalX"); its type stays the file's.
+_REGISTRY = ("X Y Z Intensity Amplitude Reflectance ReturnNumber NumberOfReturns ScanDirectionFlag "
+             "EdgeOfFlightLine Classification ScanAngleRank UserData PointSourceId Red Green Blue GpsTime "
+             "InternalTime OffsetTime IsPpsLocked StartPulse ReflectedPulse Pdop Pitch Roll PulseWidth "
+             "Deviation PassiveSignal BackgroundRadiation PassiveX PassiveY PassiveZ XVelocity YVelocity "
+             "ZVelocity Azimuth WanderAngle XBodyAccel YBodyAccel ZBodyAccel XBodyAngRate YBodyAngRate "
+             "ZBodyAngRate Flag Mark Alpha EchoRange ScanChannel Infrared HeightAboveGround ClassFlags "
+             "LvisLfid ShotNumber LongitudeCentroid LatitudeCentroid ElevationCentroid LongitudeLow "
+             "LatitudeLow ElevationLow LongitudeHigh LatitudeHigh ElevationHigh PointId OriginId NormalX "
+             "NormalY NormalZ Curvature Density").split()
+_ALT_NAMES = {"ScanAngle": "ScanAngleRank", "Time": "OffsetTime", "PlatformHeading": "Azimuth",
+              "NearInfrared": "Infrared", "Lvis_Lfid": "LvisLfid", "Longitude_Centroid": "LongitudeCentroid",
+              "Latitude_Centroid": "LatitudeCentroid", "Elevation_Centroid": "ElevationCentroid",
+              "Longitude_Low": "LongitudeLow", "Latitude_Low": "LatitudeLow", "Elevation_Low": "ElevationLow",
+              "Longitude_High": "LongitudeHigh", "Latitude_High": "LatitudeHigh",
+              "Elevation_High": "ElevationHigh", "nx": "NormalX", "ny": "NormalY", "nz": "NormalZ"}
+_BY_UPPER = {n.upper(): n for n in _REGISTRY} | {k.upper(): v for k, v in _ALT_NAMES.items()}
+
+
+def pdal_name(name: str) -> str:
+    """The name PDAL gives a dimension read from a file (registered name, else as written)."""
+    return _BY_UPPER.get(str(name).upper(), str(name))

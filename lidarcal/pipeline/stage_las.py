@@ -84,16 +84,20 @@ def read_las_view(options: dict) -> PointView:
     # extra bytes as PDAL 2.8's LasReader: described ones only in LAS 1.4 files (1.0-1.3: with
     # use_eb_vlr), scaled ones as double (scale and offset applied), an array type as one
     # dimension per element named name0, name1, ...; undescribed ("unregistered") bytes dropped
+    # undocumented ones (data type 0) dropped too; a name PDAL's dimension registry knows
+    # (ignoring case, alternate names included) takes the registered name
     use_eb = minor >= 4 or _as_bool(options.get("use_eb_vlr"))
+    untyped = _untyped_extra_bytes(las)
     for dim in fmt.extra_dimensions:
-        if not use_eb or getattr(dim, "description", "") == "Un-registered ExtraBytes":
+        if not use_eb or getattr(dim, "description", "") == "Un-registered ExtraBytes" or dim.name in untyped:
             continue
         arr = np.array(las[dim.name])
+        name = D.pdal_name(dim.name)
         if arr.ndim == 2:
             for i in range(arr.shape[1]):
-                arrays[f"{dim.name}{i}"] = np.ascontiguousarray(arr[:, i])
+                arrays[f"{name}{i}"] = np.ascontiguousarray(arr[:, i])
         else:
-            arrays[dim.name] = arr
+            arrays[name] = arr
     if options.get("count") not in (None, ""):
         k = int(options["count"])
         arrays = {k2: v[:k] for k2, v in arrays.items()}
@@ -136,6 +140,16 @@ def _forwardable_vlrs(las) -> tuple:
             data = v.record_data_bytes()
         out.append((str(v.user_id), int(v.record_id), str(v.description), bytes(data)))
     return tuple(out)
+
+
+def _untyped_extra_bytes(las) -> set:
+    """Names of the extra bytes described with data type 0 ("undocumented extra bytes")."""
+    out = set()
+    for v in las.header.vlrs:
+        for st in getattr(v, "extra_bytes_structs", ()) or ():
+            if int(st.data_type) == 0:
+                out.add(bytes(st.name).rstrip(b"\0").decode("ascii", "replace"))
+    return out
 
 
 def _as_bool(v) -> bool:
