@@ -100,6 +100,21 @@ def test_stage_reads_only_documented_globals(stage):
     assert "pdalargs" in pdal_used
 
 
+@pytest.mark.parametrize("stage", sorted(STAGES))
+def test_stage_script_is_a_thin_shim(stage):
+    """One import (the engine function of lidarcal.pipeline.stages), no path bootstrap (PDAL
+    compiles the script under its module name: no __file__), a function of a few statements."""
+    import ast
+
+    text = (stages_dir() / f"{stage}.py").read_text()
+    tree = ast.parse(text)
+    imports = [n for n in ast.walk(tree) if isinstance(n, (ast.Import, ast.ImportFrom))]
+    assert [(i.module, [a.name for a in i.names]) for i in imports] == [("lidarcal.pipeline.stages", [stage])]
+    assert "__file__" not in text and "sys.path" not in text
+    func = next(n for n in tree.body if isinstance(n, ast.FunctionDef) and n.name == STAGES[stage])
+    assert len(func.body) <= 5
+
+
 def test_globals_checker_catches_a_stray_global(tmp_path):
     bad = tmp_path / "bad.py"
     bad.write_text("def f(ins, outs):\n    outs['Z'] = ins['Z'] * options['k']\n    return pdalargs\n")
@@ -269,3 +284,61 @@ def test_reconstruct_through_real_pdal(flight, tmp_path):
     real = run_pipeline(nodes, backend="pdal")
     for k in ("X", "Y", "Z"):
         assert np.allclose(np.sort(real.views[0][k]), np.sort(emb.views[0][k]), atol=1e-9)
+
+
+# ---------------------------------------------------------------- spatialreference, every form
+def test_spatialreference_every_form_parses_to_one_crs():
+    """WKT2, WKT1, PROJJSON (text and object), python plugins 1.6.7's {"srs": {...}} (object and
+    JSON text), and the empty forms (no CRS; pdalargs crs as fallback) through one function."""
+    import pyproj
+
+    from lidarcal.errors import InputError
+    from lidarcal.pipeline.stages import parse_spatialreference, pdal_spatialreference
+
+    crs = pyproj.CRS.from_epsg(32610)
+    forms = [crs.to_wkt(), crs.to_wkt("WKT1_GDAL"), crs.to_json(), crs.to_json_dict(), "EPSG:32610",
+             pdal_spatialreference(crs.to_wkt()), json.dumps(pdal_spatialreference(crs.to_wkt())),
+             {"srs": {"wkt": crs.to_wkt("WKT1_GDAL"), "compoundwkt": "", "json": ""}}]
+    for form in forms:
+        assert parse_spatialreference(form).to_epsg() == 32610, str(form)[:60]
+    empty = pdal_spatialreference("")
+    for form in ("", None, "   ", empty, json.dumps(empty), {}):
+        assert parse_spatialreference(form) is None, form
+        assert parse_spatialreference(form, "EPSG:32610").to_epsg() == 32610
+    with pytest.raises(InputError, match="spatial reference not understood"):
+        parse_spatialreference("not a CRS at all")
+    # a compound CRS keeps its vertical part
+    comp = pyproj.CRS("EPSG:32610+5703")
+    got = parse_spatialreference(json.dumps(pdal_spatialreference(comp.to_wkt())))
+    assert got.is_compound and got == comp
+
+
+_PROBE = ("import json\n"
+          "def probe(ins, outs):\n"
+          "    with open(pdalargs['out'], 'w') as fh:\n"
+          "        json.dump({'srs': spatialreference, 'pdalargs_type': type(pdalargs).__name__}, fh)\n"
+          "    return True\n")
+
+
+@pytest.mark.parametrize("backend", ["embedded", pytest.param("pdal", marks=pytest.mark.skipif(
+    bool(PDAL_REASON), reason=f"real PDAL not available: {PDAL_REASON}"))])
+def test_spatialreference_as_the_runner_hands_it(flight, tmp_path, backend):
+    """What each runner really hands a stage parses to the file's CRS; no CRS gives None; the
+    embedded runner hands the same keys as python plugins 1.6.7."""
+    from lidarcal.pipeline.stages import parse_spatialreference
+
+    nocrs = tmp_path / "nocrs.las"
+    new_las(nocrs, np.zeros((3, 3)) + [1.0, 2.0, 3.0], {"intensity": np.ones(3, np.uint16)}, point_format=3)
+    seen = {}
+    for name, src in (("crs", flight / "line.laz"), ("none", nocrs)):
+        out = tmp_path / f"{name}.json"
+        run_pipeline([str(src), {"type": "filters.python", "source": _PROBE, "module": "probe", "function": "probe",
+                                 "pdalargs": {"out": str(out)}}], backend=backend)
+        seen[name] = json.loads(out.read_text())
+    assert parse_spatialreference(seen["crs"]["srs"]).to_epsg() == 32610
+    assert parse_spatialreference(seen["none"]["srs"]) is None
+    assert seen["crs"]["pdalargs_type"] == "dict"
+    from lidarcal.pipeline.stages import pdal_spatialreference
+
+    assert set(seen["crs"]["srs"]["srs"]) == set(pdal_spatialreference("EPSG:32610")["srs"])   # PDAL's keys
+    assert set(seen["none"]["srs"]["srs"]) == set(pdal_spatialreference("")["srs"])
