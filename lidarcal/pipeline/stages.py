@@ -99,9 +99,17 @@ def pdal_spatialreference(wkt: str) -> dict:
     out = dict(empty, compoundwkt=crs.to_wkt(), horizontal=wkt1, wkt=wkt1,
                isgeocentric=bool(crs.is_geocentric), isgeographic=bool(crs.is_geographic),
                json=crs.to_json_dict(), prettywkt=horiz.to_wkt("WKT1_GDAL", pretty=True) or "",
-               prettycompoundwkt=crs.to_wkt(pretty=True), proj4=crs.to_proj4() or "",
+               prettycompoundwkt=crs.to_wkt(pretty=True), proj4=_proj4(crs),
                vertical=vert.to_wkt("WKT1_GDAL") if vert is not None else "")
     return {"srs": out}
+
+
+def _proj4(crs) -> str:
+    import warnings
+
+    with warnings.catch_warnings():      # PROJ strings lose information; PDAL sends one anyway
+        warnings.simplefilter("ignore", UserWarning)
+        return crs.to_proj4() or ""
 
 
 # ---------------------------------------------------------------- pdalargs, arrays -> Strip
