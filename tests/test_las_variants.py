@@ -245,3 +245,25 @@ def test_copc_input_round_trip_equals_pdal(corpus, tmp_path):
         order_p = np.lexsort((p.points.array["Z"], p.points.array["Y"], p.points.array["X"]))
         assert np.array_equal(e.points.array[k][order_e], p.points.array[k][order_p]), k
     assert not any(v.user_id == "copc" for v in e.header.vlrs)          # not forwarded, as PDAL
+
+
+@needs_pdal
+@pytest.mark.parametrize("name", ["leeward/points.las", "ncalm-titan/112-one-scan-cycle.laz"])
+def test_real_samples_round_trip_equals_pdal(real_data, tmp_path, name):
+    """The real samples (LAS 1.2 format 3; LAS 1.4 format 6 with extra bytes): both runners
+    hand the same dimensions and write the same records."""
+    import laspy
+
+    src = real_data / name
+    ext = src.suffix
+    emb = _round_trip(src, tmp_path / f"emb{ext}", "embedded")
+    real = _round_trip(src, tmp_path / f"pdal{ext}", "pdal")
+    assert set(real.views[0]) == set(emb.views[0]) and real.count == emb.count
+    for k, v in real.views[0].items():
+        assert v.dtype == emb.views[0][k].dtype and v.tobytes() == np.ascontiguousarray(emb.views[0][k]).tobytes(), k
+    e, p = laspy.read(str(tmp_path / f"emb{ext}")), laspy.read(str(tmp_path / f"pdal{ext}"))
+    assert e.header.version == p.header.version and e.header.point_format.id == p.header.point_format.id
+    assert np.array_equal(e.header.scales, p.header.scales) and np.array_equal(e.header.offsets, p.header.offsets)
+    assert list(e.points.array.dtype.names) == list(p.points.array.dtype.names)
+    for k in p.points.array.dtype.names:
+        assert np.asarray(e.points.array[k]).tobytes() == np.asarray(p.points.array[k]).tobytes(), k

@@ -273,7 +273,8 @@ def test_real_files_round_trip(real_data, tmp_path, name):
     assert np.allclose(v["ScanAngleRank"], deg, atol=1e-4)
 
 
-def test_real_titan_tpu_pipeline_equals_lidarcal_tpu(real_data, tmp_path):
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_real_titan_tpu_pipeline_equals_lidarcal_tpu(real_data, tmp_path, backend):
     """tpu.json on the NCALM Titan sample against lidarcal's own TPU writer (``lidarcal tpu``)."""
     from lidarcal.csm.tpu import tpu_file
 
@@ -281,7 +282,7 @@ def test_real_titan_tpu_pipeline_equals_lidarcal_tpu(real_data, tmp_path):
     run_pipeline(PIPES / "tpu.json", [f"readers.las.filename={d / '112-one-scan-cycle.laz'}",
                                        f"covariance.pdalargs.trajectory={d / '112-trajectory.txt'}",
                                        f"covariance.pdalargs.uncertainty={d / 'Titan-C2-1064nm.json'}",
-                                       f"tpu.filename={tmp_path / 'tpu_#.laz'}"], backend="embedded", strict=True)
+                                       f"tpu.filename={tmp_path / 'tpu_#.laz'}"], backend=backend, strict=True)
     tpu_file(d / "112-one-scan-cycle.laz", tmp_path / "ref.laz", d / "112-trajectory.txt", d / "Titan-C2-1064nm.json")
     got, want = read_las(tmp_path / "tpu_1.laz"), read_las(tmp_path / "ref.laz")
     for k in ("TpuStdX", "TpuStdY", "TpuStdZ", "TpuCovXY", "TpuCovXZ", "TpuCovYZ"):
