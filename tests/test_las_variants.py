@@ -267,3 +267,37 @@ def test_real_samples_round_trip_equals_pdal(real_data, tmp_path, name):
     assert list(e.points.array.dtype.names) == list(p.points.array.dtype.names)
     for k in p.points.array.dtype.names:
         assert np.asarray(e.points.array[k]).tobytes() == np.asarray(p.points.array[k]).tobytes(), k
+
+
+@pytest.mark.parametrize("backend", ["embedded", pytest.param("pdal", marks=needs_pdal)])
+def test_extra_dims_all_keeps_what_the_output_format_cannot_hold(tmp_path, backend):
+    """Format 7 in, format 1 out with extra_dims all: ScanChannel and the colours become extra
+    bytes (PDAL 2.8.4's rule), with their values; values format 1 cannot hold are refused."""
+    import laspy
+
+    from lidarcal.errors import InputError
+
+    rng = np.random.default_rng(5)
+    las = laspy.LasData(laspy.LasHeader(point_format=7, version="1.4"))
+    las.x, las.y, las.z = rng.uniform(0, 100, (3, N))
+    las.return_number = rng.integers(1, 6, N)
+    las.number_of_returns = np.maximum(las.return_number, 5)
+    las.scan_angle = np.round(rng.uniform(-30, 30, N) / 0.006)
+    las.scanner_channel = rng.integers(0, 4, N)
+    las.red, las.green, las.blue = rng.integers(0, 65536, (3, N))
+    las.gps_time = rng.uniform(0, 1e5, N)
+    src, out = tmp_path / "f7.las", tmp_path / "f1.las"
+    las.write(str(src))
+    run_pipeline([str(src), {"type": "writers.las", "filename": str(out), "dataformat_id": 1, "extra_dims": "all",
+                             "forward": "scale,offset"}], backend=backend)
+    a, b = laspy.read(str(src)), laspy.read(str(out))
+    assert b.point_format.id == 1
+    assert list(b.point_format.extra_dimension_names) == ["ScanChannel", "Red", "Green", "Blue"]
+    for new, old in (("ScanChannel", "scanner_channel"), ("Red", "red"), ("Green", "green"), ("Blue", "blue")):
+        assert np.array_equal(np.asarray(b[new]), np.asarray(a[old])), new
+    assert np.array_equal(np.asarray(b.X), np.asarray(a.X))
+    assert np.array_equal(np.asarray(b.scan_angle_rank), np.round(np.asarray(a.scan_angle) * 0.006))
+    las.scan_angle = np.full(N, 150.0 / 0.006)              # 150 degrees: no int8 scan angle rank
+    las.write(str(src))
+    with pytest.raises((InputError, RuntimeError), match="ScanAngleRank"):
+        run_pipeline([str(src), {"type": "writers.las", "filename": str(out), "dataformat_id": 1}], backend=backend)

@@ -308,12 +308,21 @@ def _write_one(view: PointView, options: dict, common=None) -> None:
     for pname, arr in arrays.items():
         lname = D.PDAL_TO_LASPY.get(pname)
         if lname and lname in std:
-            las[lname] = arr.astype(las[lname].dtype) if hasattr(las[lname], "dtype") else arr
+            try:
+                las[lname] = arr.astype(las[lname].dtype) if hasattr(las[lname], "dtype") else arr
+            except OverflowError as exc:       # a bit field too narrow (e.g. return 9 in format 1)
+                raise InputError(f"writers.las: {pname} does not fit point format {header.point_format.id} "
+                                 f"({exc}); write point format 6-10 (dataformat_id)") from None
         elif pname == "ScanAngleRank":
             if "scan_angle" in std:
                 las["scan_angle"] = np.round(arr.astype(np.float64) / D.SCAN_ANGLE_UNIT_NEW).astype(np.int16)
             else:
-                las["scan_angle_rank"] = np.clip(np.round(arr), -128, 127).astype(np.int8)
+                deg = np.round(arr.astype(np.float64))
+                if deg.size and (deg.min() < -128 or deg.max() > 127):
+                    raise InputError(f"writers.las: ScanAngleRank {float(np.abs(arr).max()):g} does not fit point "
+                                     f"format {header.point_format.id} (whole degrees -128..127, as PDAL refuses "
+                                     "too); write point format 6-10 (dataformat_id)")
+                las["scan_angle_rank"] = deg.astype(np.int8)
         elif pname in wanted_extra:
             las[pname] = arr.astype(wanted_extra[pname])
     with atomic_path(path) as tmp:
@@ -325,8 +334,11 @@ def _extra_dims(view: PointView, value, std: set) -> dict:
     if not value:
         return {}
     if str(value).strip() == "all":
-        mapped = {D.LASPY_TO_PDAL[k] for k in std if k in D.LASPY_TO_PDAL} | {"X", "Y", "Z", "ScanAngleRank"}
-        return {k: a.dtype for k, a in view.arrays.items() if k not in mapped and k not in D.PDAL_TYPES}
+        # as PDAL: every dimension the output point format cannot hold (Overlap it always can:
+        # the flag of formats 6-10, class 12 in formats 0-5)
+        mapped = {D.LASPY_TO_PDAL[k] for k in std if k in D.LASPY_TO_PDAL} | {"X", "Y", "Z", "ScanAngleRank",
+                                                                            "Overlap"}
+        return {k: a.dtype for k, a in view.arrays.items() if k not in mapped}
     out = D.parse_dimension_list(value, "writers.las extra_dims")
     for k in out:
         if k not in view.arrays:
