@@ -275,6 +275,43 @@ def test_reconstruct_in_pipeline(flight, tmp_path):
 
 
 @pytest.mark.skipif(bool(PDAL_REASON), reason=f"real PDAL not available: {PDAL_REASON}")
+@pytest.mark.parametrize("stage", ["reconstruct", "intensity", "covariance"])
+def test_stage_gives_the_same_arrays_under_both_runners(flight, tmp_path, stage):
+    """Each stage through real PDAL and through the embedded executor: every dimension of the
+    resulting view identical (same engine call on the same arrays), metadata of the same name."""
+    unc = {"sensor_x": 0.05, "sensor_y": 0.05, "sensor_z": 0.08, "range": 0.02, "roll": 1e-4, "pitch": 1e-4,
+           "yaw": 2e-4}
+    args = {"trajectory": str(flight / "traj.csv")}
+    add = []
+    if stage == "reconstruct":
+        args["calibration"] = str(_calibration_file(tmp_path / "cal.json", [0.1, -0.2, 0.3, 1e-4, 0, 2e-4, 0, 0]))
+        add = ["CorrectionX=double", "CorrectionY=double", "CorrectionZ=double"]
+    elif stage == "intensity":
+        add = ["intensity_corrected=float", "intensity_original=uint16", "incidence_angle=float", "range_m=float",
+               "radiometric_flags=uint8"]
+    else:
+        args.update(uncertainty=unc, sets_output=str(tmp_path / "sets_BACKEND.json"))
+        add = ["TpuStdX=float", "TpuStdY=float", "TpuStdZ=float", "TpuCovXY=float", "CovarianceSetID=uint32"]
+    views = {}
+    for backend in ("embedded", "pdal"):
+        a = dict(args)
+        if "sets_output" in a:
+            a["sets_output"] = a["sets_output"].replace("BACKEND", backend)
+        nodes = [str(flight / "line.laz"),
+                 {"type": "filters.python", "script": str(stages_dir() / f"{stage}.py"), "module": f"lc_{stage}",
+                  "function": stage, "pdalargs": a, "add_dimension": add}]
+        views[backend] = run_pipeline(nodes, backend=backend).views[0]
+    emb, real = views["embedded"], views["pdal"]
+    assert set(emb) == set(real)
+    for k in real:
+        assert real[k].dtype == emb[k].dtype, k
+        assert np.ascontiguousarray(real[k]).tobytes() == np.ascontiguousarray(emb[k]).tobytes(), k
+    if stage == "covariance":
+        assert json.loads((tmp_path / "sets_pdal.json").read_text())["covariance"] == \
+            json.loads((tmp_path / "sets_embedded.json").read_text())["covariance"]
+
+
+@pytest.mark.skipif(bool(PDAL_REASON), reason=f"real PDAL not available: {PDAL_REASON}")
 def test_reconstruct_through_real_pdal(flight, tmp_path):
     cal = _calibration_file(tmp_path / "cal.json", [0.10, -0.20, 0.30, 0, 0, 0, 0, 0])
     nodes = [str(flight / "line.laz"),
