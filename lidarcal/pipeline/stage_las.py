@@ -6,13 +6,14 @@ extra bytes as dimensions of their own name; a writer writes all its input views
 (or one file per view when the filename contains ``#``), LAZ when the extension is ``.laz``.
 
 writers.las defaults are PDAL's: point format 3, LAS 1.4 (``minor_version`` 4), scale 0.01,
-offset 0, global encoding 0. ``forward`` (``all``, or a comma list of ``header``, ``scale``,
-``offset``, ``major_version``, ``minor_version``, ``dataformat_id``, ``global_encoding``,
-``filesource_id``, ``system_id``, ``software_id``) copies those values from the
-input file headers when all inputs agree on them (an explicit option wins over a forwarded
-value). VLRs are not forwarded, except the spatial reference, which is always written; PDAL's
-``forward=vlr`` is refused rather than ignored. ``scale_x``/``offset_x`` (and y, z) may
-be numbers or ``auto``.
+offset 0, global encoding 0 (the WKT bit set in LAS 1.4). ``forward`` (``all``, or a comma list
+of ``header``, ``scale``, ``offset``, ``vlr``, ``major_version``, ``minor_version``,
+``dataformat_id``, ``global_encoding``, ``filesource_id``, ``system_id``, ``software_id``)
+copies those values from the input file headers when all inputs agree on them (an explicit
+option wins over a forwarded value); ``vlr`` (in ``all``) copies the user VLRs and EVLRs.
+``scale_x``/``offset_x`` (and y, z) may be numbers or ``auto`` (offset: PDAL's mid-range).
+The LAS variants and what PDAL 2.8.4 does with each are in docs/pdal.md (tests:
+tests/test_las_variants.py).
 """
 from __future__ import annotations
 
@@ -193,13 +194,25 @@ def write_las_views(views: list, options: dict) -> list:
         raise InputError("writers.las: no 'filename'; give the output .las/.laz path")
     # as PDAL's LasWriter: a header value is forwarded only when every input view agrees on
     # it, also when '#' writes one file per view
-    common = merge_views(views).header if views else {}
+    common = _common_header(views)
     if "#" in filename:
         for i, v in enumerate(views, start=1):
             _write_one(v, dict(options, filename=filename.replace("#", str(i))), common)
     else:
         _write_one(merge_views(views) if len(views) != 1 else views[0], options, common)
     return views
+
+
+def _common_header(views: list) -> dict:
+    """The header facts every view agrees on (what ``forward`` may copy)."""
+    if not views:
+        return {}
+    header = dict(views[0].header)
+    for v in views[1:]:
+        for k in list(header):
+            if v.header.get(k) != header[k]:
+                del header[k]
+    return header
 
 
 def _forward_set(value) -> set:
