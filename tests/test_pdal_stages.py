@@ -100,6 +100,21 @@ def test_stage_reads_only_documented_globals(stage):
     assert "pdalargs" in pdal_used
 
 
+@pytest.mark.parametrize("stage", sorted(STAGES))
+def test_stage_script_is_a_thin_shim(stage):
+    """One import (the engine function of lidarcal.pipeline.stages), no path bootstrap (PDAL
+    compiles the script under its module name: no __file__), a function of a few statements."""
+    import ast
+
+    text = (stages_dir() / f"{stage}.py").read_text()
+    tree = ast.parse(text)
+    imports = [n for n in ast.walk(tree) if isinstance(n, (ast.Import, ast.ImportFrom))]
+    assert [(i.module, [a.name for a in i.names]) for i in imports] == [("lidarcal.pipeline.stages", [stage])]
+    assert "__file__" not in text and "sys.path" not in text
+    func = next(n for n in tree.body if isinstance(n, ast.FunctionDef) and n.name == STAGES[stage])
+    assert len(func.body) <= 5
+
+
 def test_globals_checker_catches_a_stray_global(tmp_path):
     bad = tmp_path / "bad.py"
     bad.write_text("def f(ins, outs):\n    outs['Z'] = ins['Z'] * options['k']\n    return pdalargs\n")
@@ -167,16 +182,20 @@ def test_intensity_matches_engine_per_strip(flight):
 
 # ---------------------------------------------------------------- covariance: engine equivalence
 def test_covariance_matches_point_tpu_and_set_ids(flight, tmp_path):
-    from lidarcal.csm.tpu import point_tpu
+    """TPU = point_tpu; CovarianceSetID and its table = the engine's group_covariances of the
+    stored values (as `lidarcal tpu --covariance-sets`), the table in CovarianceSets.to_dict form."""
+    from lidarcal.csm.precomputed import CovarianceSets, group_covariances
+    from lidarcal.csm.tpu import covariance_matrices, point_tpu
     from lidarcal.trajectory import read_trajectory
 
     unc = {"sensor_x": 0.05, "sensor_y": 0.05, "sensor_z": 0.08, "range": 0.02, "roll": 1e-4,
            "pitch": 1e-4, "yaw": 2e-4}
-    extra = {"TpuStdX": np.float32, "TpuStdZ": np.float64, "TpuCovXY": np.float32, "CovarianceSetId": np.uint32}
+    extra = {"TpuStdX": np.float32, "TpuStdY": np.float32, "TpuStdZ": np.float64, "TpuCovXY": np.float32,
+             "CovarianceSetID": np.uint32}
     ins = _ins(flight / "line.laz", extra)
     mod, fn = _load("covariance")
     outs, md = call_stage(fn, mod, ins, {"trajectory": str(flight / "traj.csv"), "uncertainty": unc,
-                                         "set_precision": 0.01, "sets_output": str(tmp_path / "sets.json")},
+                                         "set_step": 0.1, "sets_output": str(tmp_path / "sets_#.json")},
                           _srs(), strict=True)
     assert {k: v.dtype for k, v in outs.items()} == {k: np.dtype(v) for k, v in extra.items()}
     strip = read_las(flight / "line.laz")
@@ -184,23 +203,20 @@ def test_covariance_matches_point_tpu_and_set_ids(flight, tmp_path):
     ref = point_tpu(strip.xyz, strip.gps_time, traj, unc)
     assert np.allclose(outs["TpuStdZ"], ref["std_z"], rtol=1e-12)
     assert np.allclose(outs["TpuStdX"], ref["std_x"], rtol=1e-6)
-    ids = outs["CovarianceSetId"]
-    assert ids.min() == 1 and ids[0] == 1
-    key = np.round(np.column_stack([ref[k] / 0.01 for k in ("std_x", "std_y", "std_z")]
-                                   + [ref[k] / 1e-4 for k in ("cov_xy", "cov_xz", "cov_yz")]))
-    same = (key[:, None, :] == key[None, :, :]).all(axis=2)[:300, :300]
-    assert np.array_equal(same, (ids[:300, None] == ids[None, :300]))   # one id <=> one rounded matrix
-    assert 1 < ids.max() < len(ids)
-    # the look-up table (NGA Appendix B): each set's matrix is within the rounding of its points'
-    sets = json.loads((tmp_path / "sets.json").read_text())["sets"]
-    assert [s["id"] for s in sets] == list(range(1, ids.max() + 1))
-    assert sum(s["points"] for s in sets) == len(ids)
-    table = np.array([s["covariance"] for s in sets])
-    assert np.all(np.abs(np.sqrt(table[ids - 1, 2, 2]) - ref["std_z"]) <= 0.01)
-    assert json.loads(md["value"])["covariance_sets"] == ids.max()
+    stored = dict(ref, std_x=outs["TpuStdX"].astype(float), std_y=outs["TpuStdY"].astype(float),
+                  cov_xy=outs["TpuCovXY"].astype(float))
+    want_ids, want_set_ids, want_cov = group_covariances(covariance_matrices(stored), rel_step=0.1)
+    ids = outs["CovarianceSetID"]
+    assert np.array_equal(ids, want_ids) and 1 < ids.max() < len(ids)
+    sets = CovarianceSets.from_dict(json.loads((tmp_path / "sets_1.json").read_text()))   # '#' = call 1
+    assert np.array_equal(sets.ids, want_set_ids) and np.allclose(sets.cov, want_cov, rtol=1e-12)
+    assert json.loads(md["value"])["covariance_sets"] == want_set_ids.size
     with pytest.raises(StageError, match="declare the dimensions"):
         call_stage(fn, mod, _ins(flight / "line.laz"), {"trajectory": str(flight / "traj.csv"),
                                                         "uncertainty": unc}, _srs())
+    with pytest.raises(StageError, match="not CovarianceSetId"):
+        call_stage(fn, mod, _ins(flight / "line.laz", {"CovarianceSetId": np.uint32}),
+                   {"trajectory": str(flight / "traj.csv"), "uncertainty": unc}, _srs())
 
 
 # ---------------------------------------------------------------- bad pdalargs
@@ -259,6 +275,43 @@ def test_reconstruct_in_pipeline(flight, tmp_path):
 
 
 @pytest.mark.skipif(bool(PDAL_REASON), reason=f"real PDAL not available: {PDAL_REASON}")
+@pytest.mark.parametrize("stage", ["reconstruct", "intensity", "covariance"])
+def test_stage_gives_the_same_arrays_under_both_runners(flight, tmp_path, stage):
+    """Each stage through real PDAL and through the embedded executor: every dimension of the
+    resulting view identical (same engine call on the same arrays), metadata of the same name."""
+    unc = {"sensor_x": 0.05, "sensor_y": 0.05, "sensor_z": 0.08, "range": 0.02, "roll": 1e-4, "pitch": 1e-4,
+           "yaw": 2e-4}
+    args = {"trajectory": str(flight / "traj.csv")}
+    add = []
+    if stage == "reconstruct":
+        args["calibration"] = str(_calibration_file(tmp_path / "cal.json", [0.1, -0.2, 0.3, 1e-4, 0, 2e-4, 0, 0]))
+        add = ["CorrectionX=double", "CorrectionY=double", "CorrectionZ=double"]
+    elif stage == "intensity":
+        add = ["intensity_corrected=float", "intensity_original=uint16", "incidence_angle=float", "range_m=float",
+               "radiometric_flags=uint8"]
+    else:
+        args.update(uncertainty=unc, sets_output=str(tmp_path / "sets_BACKEND.json"))
+        add = ["TpuStdX=float", "TpuStdY=float", "TpuStdZ=float", "TpuCovXY=float", "CovarianceSetID=uint32"]
+    views = {}
+    for backend in ("embedded", "pdal"):
+        a = dict(args)
+        if "sets_output" in a:
+            a["sets_output"] = a["sets_output"].replace("BACKEND", backend)
+        nodes = [str(flight / "line.laz"),
+                 {"type": "filters.python", "script": str(stages_dir() / f"{stage}.py"), "module": f"lc_{stage}",
+                  "function": stage, "pdalargs": a, "add_dimension": add}]
+        views[backend] = run_pipeline(nodes, backend=backend).views[0]
+    emb, real = views["embedded"], views["pdal"]
+    assert set(emb) == set(real)
+    for k in real:
+        assert real[k].dtype == emb[k].dtype, k
+        assert np.ascontiguousarray(real[k]).tobytes() == np.ascontiguousarray(emb[k]).tobytes(), k
+    if stage == "covariance":
+        assert json.loads((tmp_path / "sets_pdal.json").read_text())["covariance"] == \
+            json.loads((tmp_path / "sets_embedded.json").read_text())["covariance"]
+
+
+@pytest.mark.skipif(bool(PDAL_REASON), reason=f"real PDAL not available: {PDAL_REASON}")
 def test_reconstruct_through_real_pdal(flight, tmp_path):
     cal = _calibration_file(tmp_path / "cal.json", [0.10, -0.20, 0.30, 0, 0, 0, 0, 0])
     nodes = [str(flight / "line.laz"),
@@ -268,3 +321,61 @@ def test_reconstruct_through_real_pdal(flight, tmp_path):
     real = run_pipeline(nodes, backend="pdal")
     for k in ("X", "Y", "Z"):
         assert np.allclose(np.sort(real.views[0][k]), np.sort(emb.views[0][k]), atol=1e-9)
+
+
+# ---------------------------------------------------------------- spatialreference, every form
+def test_spatialreference_every_form_parses_to_one_crs():
+    """WKT2, WKT1, PROJJSON (text and object), python plugins 1.6.7's {"srs": {...}} (object and
+    JSON text), and the empty forms (no CRS; pdalargs crs as fallback) through one function."""
+    import pyproj
+
+    from lidarcal.errors import InputError
+    from lidarcal.pipeline.stages import parse_spatialreference, pdal_spatialreference
+
+    crs = pyproj.CRS.from_epsg(32610)
+    forms = [crs.to_wkt(), crs.to_wkt("WKT1_GDAL"), crs.to_json(), crs.to_json_dict(), "EPSG:32610",
+             pdal_spatialreference(crs.to_wkt()), json.dumps(pdal_spatialreference(crs.to_wkt())),
+             {"srs": {"wkt": crs.to_wkt("WKT1_GDAL"), "compoundwkt": "", "json": ""}}]
+    for form in forms:
+        assert parse_spatialreference(form).to_epsg() == 32610, str(form)[:60]
+    empty = pdal_spatialreference("")
+    for form in ("", None, "   ", empty, json.dumps(empty), {}):
+        assert parse_spatialreference(form) is None, form
+        assert parse_spatialreference(form, "EPSG:32610").to_epsg() == 32610
+    with pytest.raises(InputError, match="spatial reference not understood"):
+        parse_spatialreference("not a CRS at all")
+    # a compound CRS keeps its vertical part
+    comp = pyproj.CRS("EPSG:32610+5703")
+    got = parse_spatialreference(json.dumps(pdal_spatialreference(comp.to_wkt())))
+    assert got.is_compound and got == comp
+
+
+_PROBE = ("import json\n"
+          "def probe(ins, outs):\n"
+          "    with open(pdalargs['out'], 'w') as fh:\n"
+          "        json.dump({'srs': spatialreference, 'pdalargs_type': type(pdalargs).__name__}, fh)\n"
+          "    return True\n")
+
+
+@pytest.mark.parametrize("backend", ["embedded", pytest.param("pdal", marks=pytest.mark.skipif(
+    bool(PDAL_REASON), reason=f"real PDAL not available: {PDAL_REASON}"))])
+def test_spatialreference_as_the_runner_hands_it(flight, tmp_path, backend):
+    """What each runner really hands a stage parses to the file's CRS; no CRS gives None; the
+    embedded runner hands the same keys as python plugins 1.6.7."""
+    from lidarcal.pipeline.stages import parse_spatialreference
+
+    nocrs = tmp_path / "nocrs.las"
+    new_las(nocrs, np.zeros((3, 3)) + [1.0, 2.0, 3.0], {"intensity": np.ones(3, np.uint16)}, point_format=3)
+    seen = {}
+    for name, src in (("crs", flight / "line.laz"), ("none", nocrs)):
+        out = tmp_path / f"{name}.json"
+        run_pipeline([str(src), {"type": "filters.python", "source": _PROBE, "module": "probe", "function": "probe",
+                                 "pdalargs": {"out": str(out)}}], backend=backend)
+        seen[name] = json.loads(out.read_text())
+    assert parse_spatialreference(seen["crs"]["srs"]).to_epsg() == 32610
+    assert parse_spatialreference(seen["none"]["srs"]) is None
+    assert seen["crs"]["pdalargs_type"] == "dict"
+    from lidarcal.pipeline.stages import pdal_spatialreference
+
+    assert set(seen["crs"]["srs"]["srs"]) == set(pdal_spatialreference("EPSG:32610")["srs"])   # PDAL's keys
+    assert set(seen["none"]["srs"]["srs"]) == set(pdal_spatialreference("")["srs"])

@@ -28,6 +28,11 @@ PDAL_TYPES = {
     "GpsTime": np.float64,
     "ScanChannel": np.uint8,
     "Red": np.uint16, "Green": np.uint16, "Blue": np.uint16, "Infrared": np.uint16,
+    # waveform packets (formats 4, 5, 9, 10; LAS 1.4 R15 Table 14): PDAL 2.8 does not read
+    # these formats; the embedded executor keeps the fields under these names
+    "WavePacketDescriptorIndex": np.uint8, "WaveformDataOffset": np.uint64,
+    "WaveformPacketSize": np.uint32, "ReturnPointWaveformLocation": np.float32,
+    "WaveformXt": np.float32, "WaveformYt": np.float32, "WaveformZt": np.float32,
 }
 
 #: laspy field name -> PDAL name (scan angle is handled apart: it is scaled by format)
@@ -40,6 +45,9 @@ LASPY_TO_PDAL = {
     "user_data": "UserData", "point_source_id": "PointSourceId",
     "gps_time": "GpsTime", "scanner_channel": "ScanChannel",
     "red": "Red", "green": "Green", "blue": "Blue", "nir": "Infrared",
+    "wavepacket_index": "WavePacketDescriptorIndex", "wavepacket_offset": "WaveformDataOffset",
+    "wavepacket_size": "WaveformPacketSize", "return_point_wave_location": "ReturnPointWaveformLocation",
+    "x_t": "WaveformXt", "y_t": "WaveformYt", "z_t": "WaveformZt",
 }
 PDAL_TO_LASPY = {v: k for k, v in LASPY_TO_PDAL.items()}
 
@@ -106,3 +114,29 @@ def schema_of(arrays: dict) -> dict:
         kind = "floating" if dt.kind == "f" else ("signed" if dt.kind == "i" else "unsigned")
         dims.append({"name": name, "type": kind, "size": int(dt.itemsize)})
     return {"schema": {"dimensions": dims}}
+
+
+#: PDAL's dimension registry (names, and the alternate names that resolve to them): an
+#: extra-bytes dimension whose name matches one, ignoring case, takes the registered name
+#: (e.g. "Time" -> "OffsetTime", "nx" -> "NormalX"); its type stays the file's.
+_REGISTRY = ("X Y Z Intensity Amplitude Reflectance ReturnNumber NumberOfReturns ScanDirectionFlag "
+             "EdgeOfFlightLine Classification ScanAngleRank UserData PointSourceId Red Green Blue GpsTime "
+             "InternalTime OffsetTime IsPpsLocked StartPulse ReflectedPulse Pdop Pitch Roll PulseWidth "
+             "Deviation PassiveSignal BackgroundRadiation PassiveX PassiveY PassiveZ XVelocity YVelocity "
+             "ZVelocity Azimuth WanderAngle XBodyAccel YBodyAccel ZBodyAccel XBodyAngRate YBodyAngRate "
+             "ZBodyAngRate Flag Mark Alpha EchoRange ScanChannel Infrared HeightAboveGround ClassFlags "
+             "LvisLfid ShotNumber LongitudeCentroid LatitudeCentroid ElevationCentroid LongitudeLow "
+             "LatitudeLow ElevationLow LongitudeHigh LatitudeHigh ElevationHigh PointId OriginId NormalX "
+             "NormalY NormalZ Curvature Density").split()
+_ALT_NAMES = {"ScanAngle": "ScanAngleRank", "Time": "OffsetTime", "PlatformHeading": "Azimuth",
+              "NearInfrared": "Infrared", "Lvis_Lfid": "LvisLfid", "Longitude_Centroid": "LongitudeCentroid",
+              "Latitude_Centroid": "LatitudeCentroid", "Elevation_Centroid": "ElevationCentroid",
+              "Longitude_Low": "LongitudeLow", "Latitude_Low": "LatitudeLow", "Elevation_Low": "ElevationLow",
+              "Longitude_High": "LongitudeHigh", "Latitude_High": "LatitudeHigh",
+              "Elevation_High": "ElevationHigh", "nx": "NormalX", "ny": "NormalY", "nz": "NormalZ"}
+_BY_UPPER = {n.upper(): n for n in _REGISTRY} | {k.upper(): v for k, v in _ALT_NAMES.items()}
+
+
+def pdal_name(name: str) -> str:
+    """The name PDAL gives a dimension read from a file (registered name, else as written)."""
+    return _BY_UPPER.get(str(name).upper(), str(name))
