@@ -364,3 +364,24 @@ def test_cli_compare_prints_the_difference_from_the_delivered_trajectory(real_da
     assert main(["trajectory", str(d / "112-one-scan-cycle.laz"), "--out", str(out2),
                  "--compare", str(tmp_path / "none.txt"), "--no-progress"]) == 2
     assert not out2.exists()
+
+
+def test_trajectory_stage_through_real_pdal_is_the_engine(real_data, tmp_path):
+    from lidarcal.io.las import read_las
+    from lidarcal.pipeline import run_pipeline, stages_dir
+    from lidarcal.pipeline.real_pdal import pdal_unavailable_reason
+
+    reason = pdal_unavailable_reason()
+    if reason:
+        pytest.skip(f"real PDAL not available: {reason}")
+    laz = real_data / "ncalm-titan" / "112-one-scan-cycle.laz"
+    out = tmp_path / "pdal.csv"
+    nodes = [str(laz), {"type": "filters.python", "script": str(stages_dir() / "trajectory.py"),
+                        "module": "lidarcal_trajectory", "function": "trajectory",
+                        "pdalargs": {"output": str(out), "rate": 0.01}}]
+    res = run_pipeline(nodes, backend="pdal")
+    ref = rebuild_trajectory([read_las(laz)], rate=0.01).save(tmp_path / "e.csv")
+    a = np.loadtxt(out, delimiter=",", comments="#", skiprows=3)
+    b = np.loadtxt(ref, delimiter=",", comments="#", skiprows=3)
+    assert a.shape == b.shape and np.allclose(a, b, atol=1e-3)
+    assert len(res.views[0]["X"]) == read_las(laz).n  # the points pass through
