@@ -194,6 +194,27 @@ class CalibrationResult:
         except (KeyError, TypeError) as exc:
             raise InputError(f"not a lidarcal calibration file (missing {exc}); produce one with "
                              "`lidarcal calibrate`") from exc
+        # values must be finite numbers and the covariance 8 x 8 (a text value or NaN would be
+        # written as INT_MIN coordinates by apply; docs/cli.md "Inputs and outputs")
+        fix = "; use a calibration.json written by `lidarcal calibrate`"
+        for n, v in zip(PARAM_NAMES, delta):
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
+                raise InputError(f"parameter {n} of the calibration has value {v!r}, not a finite "
+                                 f"number{fix}")
+        for n, v in status.items():
+            if v not in ("estimated", "fixed"):
+                raise InputError(f"parameter {n} of the calibration has status {v!r} (estimated or "
+                                 f"fixed){fix}")
+        for key, mat in (("covariance", cov), ("covariance_formal", d.get("covariance_formal"))):
+            if mat is None and key == "covariance_formal":
+                continue
+            try:
+                arr = np.asarray(mat, dtype=float)
+            except (TypeError, ValueError):
+                raise InputError(f"the {key} of the calibration is not a matrix of numbers{fix}") from None
+            if arr.shape != (M, M) or not np.all(np.isfinite(arr)):
+                raise InputError(f"the {key} of the calibration must be {M} x {M} finite numbers "
+                                 f"(got shape {arr.shape}){fix}")
         return cls(delta=delta, covariance=cov, covariance_formal=d.get("covariance_formal"),
                    status=status, reasons=reasons, sigma0=d.get("sigma0", float("nan")),
                    q=d.get("q", 0), m=d.get("m", 0), iterations=d.get("iterations", 0),
@@ -214,6 +235,9 @@ class CalibrationResult:
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise InputError(f"{path} is not valid JSON ({exc}); use a calibration.json written by "
                              "`lidarcal calibrate`") from exc
+        if not isinstance(d, dict):
+            raise InputError(f"{path} is not a lidarcal calibration file (a JSON object written by "
+                             "`lidarcal calibrate`)")
         return cls.from_dict(d)
 
 

@@ -8,7 +8,8 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
-from .common import add_trajectory, load_trajectory_for, progress_bar
+from .common import (add_trajectory, check_crs, check_numbers, dropped_control, load_trajectory_for, progress_bar,
+                     run_files)
 
 log = logging.getLogger(__name__)
 
@@ -102,29 +103,55 @@ def register(sub) -> None:
 
 def run_calibrate(args) -> int:
     from ..calibration import calibrate
+    from ..errors import InputError
     from ..io.control import read_control
     from ..io.las import read_strips
+    from ..options import calibration_options
 
-    for path in [args.out] + ([args.report] if args.report else []):
-        if Path(path).resolve() in {Path(s).resolve() for s in args.strips}:
-            from ..errors import InputError
-            raise InputError(f"{path} is an input strip; choose another output path")
+    # before any work: files, options, numbers (docs/cli.md, "Inputs and outputs")
+    rf = run_files(args, lists=[("strip", args.strips)], inputs=[("--control", args.control)],
+                   outputs=[("--out", args.out), ("--report", args.report)])
+    check_crs(args)
+    check_numbers(args, "gnss_tau", "ins_tau")
+    options = _error_model(args)
+    options.update(_option_pairs(args.option))
+    options = calibration_options(options, prefix="--option ")
     strips = read_strips(args.strips)
     traj = load_trajectory_for(args, strips[0].crs)
     control = read_control(args.control) if args.control else None
+    dropped = {}
+    if control is not None:
+        dropped = dropped_control(control, strips)
+        n_drop = dropped["control_nan"] + dropped["control_outside"]
+        if n_drop == dropped["control_total"] and len(strips) < 2:
+            raise InputError(f"none of the {n_drop} control points of {args.control} can be used (no finite "
+                             "x, y, z or outside the strips); check the file and its CRS")
     prog = None if args.no_progress else progress_bar("calibrate")
-    options = _error_model(args)
-    options.update(_option_pairs(args.option))
     res = calibrate(strips, traj, control=control, pairs=args.pairs, params=args.params,
                     progress=prog, **options)
     res.inputs["files"] = [str(s) for s in args.strips]
     res.inputs["trajectory"] = str(args.trajectory)
     res.inputs["control_file"] = args.control
-    res.save(args.out)
-    if args.report:
-        from ..quality import calibration_report
+    if dropped:
+        res.inputs["dropped"] = {k: v for k, v in dropped.items() if k != "message"}
+        if dropped.get("message"):
+            res.warnings.append(dropped["message"])
+    # strip pairs: candidates (auto: every pair), kept for their overlap, used (with accepted
+    # point-patch correspondences at the end)
+    n_cand = len(strips) * (len(strips) - 1) // 2 if args.pairs == "auto" else len(res.pairs)
+    used = sum(1 for p in res.pairs if (p.get("n_after") or 0) > 0)
+    res.inputs.setdefault("dropped", {})["pairs"] = {
+        "candidates": n_cand, "overlapping": len(res.pairs), "used": used,
+        "without_overlap": n_cand - len(res.pairs), "without_correspondences": len(res.pairs) - used}
+    if len(res.pairs) - used:
+        log.warning("%d of %d overlapping strip pairs gave no accepted correspondence and were not used",
+                    len(res.pairs) - used, len(res.pairs))
+    with rf.transaction():
+        res.save(args.out)
+        if args.report:
+            from ..quality import calibration_report
 
-        calibration_report(res).save(args.report)
+            calibration_report(res).save(args.report)
     from ..biasmodel import PARAM_NAMES
 
     from ..biasmodel import ANGLE_PARAMS, to_display
@@ -136,17 +163,22 @@ def run_calibrate(args) -> int:
         print(f"{name:6s} {res.status[name]:9s} {to_display(name, res.delta[j]):12.5g} {sig}  {unit}")
     print(f"sigma0 {res.sigma0:.4f} m, q {res.q}, m {res.m}, iterations {res.iterations}; wrote {args.out}")
     for w in res.warnings:
-        log.warning(w)
+        if w != dropped.get("message"):
+            log.warning(w)
     return 0
 
 
 def run_apply(args) -> int:
     from ..calibration import CalibrationResult, apply_calibration
-    from ..errors import InputError
     from ..io.las import read_las, write_las
 
-    if Path(args.output).resolve() == Path(args.input).resolve():
-        raise InputError("the output would overwrite the input; choose another output path")
+    from ..csm.precomputed import SIDECAR_SUFFIX
+
+    rf = run_files(args, inputs=[("input", args.input), ("--calibration", args.calibration)],
+                   outputs=[("output", args.output)]
+                   + ([("covariance sets sidecar", str(args.output) + SIDECAR_SUFFIX)]
+                      if args.covariance_sets else []))
+    check_crs(args)
     res = CalibrationResult.load(args.calibration)
     strip = read_las(args.input)
     traj = load_trajectory_for(args, strip.crs)
@@ -161,10 +193,12 @@ def run_apply(args) -> int:
 
         set_ids, sets = covariance_sets_for_calibration(
             geom, res.covariance, metadata={"calibration": str(args.calibration)})
-        write_with_sets(args.output, strip, set_ids, sets, extra_dims=extra, xyz=xyz)
+        with rf.transaction():
+            write_with_sets(args.output, strip, set_ids, sets, extra_dims=extra, xyz=xyz)
         print(f"wrote {args.output}: {strip.n} points, {len(sets.ids)} covariance sets")
         return 0
-    write_las(args.output, strip, xyz=xyz, extra_dims=extra)
+    with rf.transaction():
+        write_las(args.output, strip, xyz=xyz, extra_dims=extra)
     print(f"wrote {args.output}: {strip.n} points, mean correction "
           f"({corr[:, 0].mean():+.3f}, {corr[:, 1].mean():+.3f}, {corr[:, 2].mean():+.3f}) m")
     return 0

@@ -1,7 +1,7 @@
 """``lidarcal tpu``: per-point total propagated uncertainty (NGA.SIG.0004 Appendix A, Eq. A-3)."""
 from __future__ import annotations
 
-from .common import add_trajectory, progress_bar
+from .common import add_trajectory, check_crs, check_numbers, progress_bar, run_files
 
 
 def register(subparsers):
@@ -27,9 +27,27 @@ def register(subparsers):
 def run(args) -> int:
     from ..csm.tpu import tpu_file
 
+    from ..csm.precomputed import SIDECAR_SUFFIX
+    from ..csm.tpu import load_uncertainty
+    from ..errors import InputError
+    from ..options import check
+
+    rf = run_files(args, inputs=[("input", args.input), ("--uncertainty", args.uncertainty)],
+                   outputs=[("output", args.output)]
+                   + ([("covariance sets sidecar", str(args.output) + SIDECAR_SUFFIX)]
+                      if args.covariance_sets else []))
+    check_crs(args)
+    check_numbers(args, "set_step")
+    unc = load_uncertainty(args.uncertainty)
+    for k, v in unc.items():
+        check(f"uncertainty {k}", v, "vertical_sigma_m")   # finite, >= 0
+    if not any(float(v) > 0 for v in unc.values()):
+        raise InputError(f"{args.uncertainty} gives no non-zero uncertainty (every TPU would be 0); give "
+                         "the sensor's a-priori sigmas (docs/tpu.md)")
     progress = None if getattr(args, "no_progress", False) else progress_bar("tpu")
-    s = tpu_file(args.input, args.output, args.trajectory, args.uncertainty, crs=args.crs,
-                 covariance_sets=args.covariance_sets, rel_step=args.set_step, progress=progress)
+    with rf.transaction():
+        s = tpu_file(args.input, args.output, args.trajectory, args.uncertainty, crs=args.crs,
+                     covariance_sets=args.covariance_sets, rel_step=args.set_step, progress=progress)
     extra = f", {s['covariance_sets']} covariance sets" if "covariance_sets" in s else ""
     print(f"{args.output}: {s['points']} points, median std Z {s['median_std_z']:.3f} m "
           f"(95%: {s['p95_std_z']:.3f} m), median horizontal {s['median_std_h']:.3f} m{extra}")

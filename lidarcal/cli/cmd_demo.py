@@ -1,7 +1,7 @@
 """``lidarcal demo``: simulate a mission and run the whole chain, ending in an HTML report."""
 from __future__ import annotations
 
-from .common import add_common, progress_bar
+from .common import add_common, check_numbers, progress_bar, run_files
 
 
 def register(sub) -> None:
@@ -17,6 +17,9 @@ def register(sub) -> None:
 
 def _run(args) -> int:
     from ..demo import run_demo
+
+    check_numbers(args, "seed")
+    run_files(folders=[("--out", args.out)])
 
     path = run_demo(args.out, preset=args.preset, seed=args.seed,
                     progress=progress_bar("demo", not args.no_progress))

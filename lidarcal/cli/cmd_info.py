@@ -6,7 +6,7 @@ import json
 
 import numpy as np
 
-from .common import add_common, add_trajectory, load_trajectory_for
+from .common import add_common, add_trajectory, check_crs, check_numbers, load_trajectory_for, run_files
 
 
 def register(sub) -> None:
@@ -64,6 +64,8 @@ def _summary(strip, traj=None) -> dict:
 def _info(args) -> int:
     from ..io.las import read_las
 
+    run_files(args, lists=[("file", args.files)])
+    check_crs(args)
     out = []
     traj = None
     for f in args.files:
@@ -85,20 +87,19 @@ def _info(args) -> int:
 
 
 def _geometry(args) -> int:
-    from pathlib import Path
-
-    from ..errors import InputError
     from ..io.las import read_las, write_las
     from ..trajectory import strip_geometry
 
-    if Path(args.input).resolve() == Path(args.output).resolve():
-        raise InputError("the output must not be the input; inputs are never modified")
+    rf = run_files(args, inputs=[("input", args.input)], outputs=[("output", args.output)])
+    check_crs(args)
+    check_numbers(args, "dt")
     s = read_las(args.input)
     traj = load_trajectory_for(args, s.crs)
     g = strip_geometry(s, traj, dt=args.dt)
-    write_las(args.output, s, extra_dims={
-        "qr_x": g.x.astype(np.float32), "qr_z": g.z.astype(np.float32),
-        "qr_k": g.k.astype(np.float32), "qr_beta": g.beta.astype(np.float32),
-        "range": g.range.astype(np.float32)})
+    with rf.transaction():
+        write_las(args.output, s, extra_dims={
+            "qr_x": g.x.astype(np.float32), "qr_z": g.z.astype(np.float32),
+            "qr_k": g.k.astype(np.float32), "qr_beta": g.beta.astype(np.float32),
+            "range": g.range.astype(np.float32)})
     print(f"wrote {args.output}: {s.n} points, range {g.range.min():.1f}-{g.range.max():.1f} m")
     return 0

@@ -7,6 +7,67 @@ import sys
 
 from .common import add_common, progress_bar
 
+#: pdalargs keys of the lidarcal filters.python stages that name files (pdal_filters/)
+_PDALARGS_INPUTS = ("trajectory", "calibration", "control", "uncertainty")
+_PDALARGS_OUTPUTS = ("output", "sets_output")
+
+
+def _read_pipeline_text(path) -> None:
+    """One clear line when the pipeline file is binary (e.g. a LAZ given by mistake) or not UTF-8."""
+    from pathlib import Path
+
+    from ..errors import InputError
+
+    text = str(path)
+    if text.lstrip().startswith(("{", "[")):
+        return
+    p = Path(text)
+    if p.is_dir():
+        raise InputError(f"pipeline {p} is a folder; give a PDAL JSON pipeline file")
+    if not p.is_file():
+        raise InputError(f"pipeline file {p} does not exist; give the path of a PDAL JSON pipeline")
+    data = p.read_bytes()
+    try:
+        data.decode("utf-8")
+    except UnicodeDecodeError:
+        what = " (it is a LAS/LAZ point cloud)" if data[:4] == b"LASF" else ""
+        raise InputError(f"{p} is not a JSON pipeline: it is not UTF-8 text{what}; give the pipeline's "
+                         ".json file (point clouds go in its readers' filename)") from None
+
+
+def _pipeline_files(stages, metadata=None):
+    """The output guard for a pipeline: readers' files and stage input files are inputs, writers'
+    files, stage outputs and ``--metadata`` are outputs (checked before the pipeline runs)."""
+    import json as _json
+
+    from ..io.outputs import RunFiles
+
+    rf = RunFiles()
+    readers = []
+    for s in stages:
+        fn = s.options.get("filename")
+        if s.type.startswith("readers.") and fn:
+            readers.append(str(fn))
+        elif s.type.startswith("writers.") and fn:
+            rf.output(f"{s.key} filename", fn)
+        if s.type == "filters.python":
+            args = s.options.get("pdalargs")
+            if isinstance(args, str):
+                try:
+                    args = _json.loads(args) if args.strip() else {}
+                except ValueError:
+                    args = {}
+            if isinstance(args, dict):
+                for k in _PDALARGS_INPUTS:
+                    if isinstance(args.get(k), str) and args[k]:
+                        rf.input(f"{s.key} pdalargs {k}", args[k])
+                for k in _PDALARGS_OUTPUTS:
+                    if isinstance(args.get(k), str) and args[k]:
+                        rf.output(f"{s.key} pdalargs {k}", args[k])
+    rf.input_list("reader filename", readers)
+    rf.output("--metadata", metadata)
+    return rf.check()
+
 
 def register(sub) -> None:
     p = sub.add_parser("pipeline", help="run PDAL JSON pipelines (PDAL or the embedded executor)",
@@ -43,10 +104,15 @@ def _run(args) -> int:
     from ..io.atomic import atomic_write_json
     from ..pipeline import run_pipeline
 
-    res = run_pipeline(args.file, overrides=args.overrides, backend=args.backend,
-                       progress=None if args.no_progress else progress_bar("pipeline"))
-    if args.metadata:
-        atomic_write_json(args.metadata, res.metadata)
+    from ..pipeline import parse_pipeline, pipeline_nodes
+
+    _read_pipeline_text(args.file)
+    rf = _pipeline_files(parse_pipeline(pipeline_nodes(args.file, args.overrides)), args.metadata)
+    with rf.transaction():
+        res = run_pipeline(args.file, overrides=args.overrides, backend=args.backend,
+                           progress=None if args.no_progress else progress_bar("pipeline"))
+        if args.metadata:
+            atomic_write_json(args.metadata, res.metadata)
     summary = {"backend": res.backend, "points": res.count, "outputs": [str(o) for o in res.outputs]}
     if args.json:
         print(json.dumps(summary, indent=2))
@@ -61,8 +127,10 @@ def _check(args) -> int:
     from ..pipeline import parse_pipeline, pipeline_nodes
     from ..pipeline.executor import check_supported
 
+    _read_pipeline_text(args.file)
     stages = parse_pipeline(pipeline_nodes(args.file, args.overrides))
     check_supported(stages)
+    _pipeline_files(stages)
     for s in stages:
         ins = ", ".join(i.key for i in s.inputs)
         print(f"{s.index:2d} {s.type:15s} {s.tag or '-':18s} <- {ins or '-'}")

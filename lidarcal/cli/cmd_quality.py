@@ -6,7 +6,8 @@ import logging
 from pathlib import Path
 
 from ..errors import InputError
-from .common import add_trajectory, load_trajectory_for, progress_bar
+from .common import (add_trajectory, check_crs, check_numbers, dropped_control, load_trajectory_for, progress_bar,
+                     run_files)
 
 log = logging.getLogger(__name__)
 
@@ -67,41 +68,52 @@ def cmd_quality(args) -> int:
     from ..quality import assess_quality
     from ..report import Report
 
-    for f in args.strips:
-        if not Path(f).is_file():
-            raise InputError(f"{f} does not exist; give the LAS/LAZ strips to assess")
     if args.calibration and not args.trajectory:
         raise InputError("--calibration needs --trajectory (Habib Eq. 13 uses each point's x, z, k, beta)")
-    inputs = {Path(f).resolve() for f in list(args.strips) + list(args.corrected or [])}
-    for out in (args.out, args.report):
-        if out and Path(out).resolve() in inputs:
-            raise InputError(f"{out} is an input strip; choose another output path")
-    if args.profiles and Path(args.profiles).exists() and not Path(args.profiles).is_dir():
-        raise InputError(f"--profiles {args.profiles} is a file; give a folder")
+    if args.corrected and len(args.corrected) != len(args.strips):
+        raise InputError(f"--corrected gives {len(args.corrected)} files for {len(args.strips)} strips; give "
+                         "one corrected strip per strip, in the same order")
+    # every input and output checked before any work (docs/cli.md, "Inputs and outputs")
+    rf = run_files(args, lists=[("strip", args.strips), ("--corrected", args.corrected or [])],
+                   inputs=[("--control", args.control), ("--calibration", args.calibration)],
+                   outputs=[("--out", args.out), ("--report", args.report)],
+                   folders=[("--profiles", args.profiles)])
+    check_crs(args)
+    check_numbers(args, "min_overlap", "max_distance", "max_points", "profile_width", "n_profiles")
+    if args.profile_line:
+        from ..options import check
+
+        for v in args.profile_line:
+            check("--profile-line", v, "nodata")
     strips = read_strips(args.strips)
     traj = load_trajectory_for(args, strips[0].crs) if args.trajectory else None
     line = None
     if args.profile_line:
         line = (args.profile_line[:2], args.profile_line[2:])
     bar = progress_bar("quality", enabled=not getattr(args, "no_progress", False))
-    if args.corrected:
-        for f in args.corrected:
-            if not Path(f).is_file():
-                raise InputError(f"{f} does not exist; give the corrected strips written by `lidarcal apply`")
     res = assess_quality(strips, traj, control=args.control, calibration=args.calibration, pairs=args.pairs,
                          corrected=read_strips(args.corrected) if args.corrected else None,
                          progress=bar, min_overlap=args.min_overlap,
                          profile=bool(args.profiles or args.report), profile_line=line,
                          profile_width=args.profile_width, n_profiles=max(1, args.n_profiles),
                          icpatch={"max_distance": args.max_distance, "max_points": args.max_points})
-    if args.out:
-        res.save(args.out)
-    if args.profiles:
-        for pth in res.save_profiles(args.profiles):
-            log.info("wrote %s", pth)
-    if args.report:
-        rep = Report("lidarcal quality: relative and absolute accuracy")
-        res.report(rep)
-        rep.save(args.report)
+    if args.control:
+        from ..io.control import read_control
+
+        dropped = dropped_control(read_control(args.control), strips)
+        if dropped.get("message"):
+            res.warnings.append(dropped["message"])
+        if res.control_before is not None:
+            res.control_before["dropped"] = {k: v for k, v in dropped.items() if k != "message"}
+    with rf.transaction():
+        if args.out:
+            res.save(args.out)
+        if args.profiles:
+            for pth in res.save_profiles(args.profiles):
+                log.info("wrote %s", pth)
+        if args.report:
+            rep = Report("lidarcal quality: relative and absolute accuracy")
+            res.report(rep)
+            rep.save(args.report)
     _print_summary(res)
     return 0

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
-from .common import add_trajectory, load_trajectory_for, progress_bar
+from .common import add_trajectory, check_crs, check_numbers, load_trajectory_for, progress_bar, run_files
 
 log = logging.getLogger(__name__)
 
@@ -25,7 +25,12 @@ def _pairs(text, cast):
         try:
             out[int(k)] = cast(v)
         except ValueError:
-            raise InputError(f"bad pair {item!r}: the class must be an integer") from None
+            raise InputError(f"bad pair {item!r}: the class must be an integer"
+                             + (" and the value a number" if cast is float else "")) from None
+        if cast is float:
+            from ..options import check
+
+            check(f"prior of class {k}", out[int(k)], "prior")
     return out
 
 
@@ -91,12 +96,28 @@ def register(sub) -> None:
 
 
 def cmd_intensity(args) -> int:
-    from ..io.atomic import atomic_write_json
     from ..io.las import read_las
-    from ..radiometry import correct_by_source, write_corrected_strip
 
+    out = Path(args.output)
+    extra_out = []
+    if args.evaluate:
+        extra_out = [("--evaluate figure", out.with_name(out.stem + "_vmr.png")),
+                     ("--evaluate summary", out.with_name(out.stem + "_radiometry.json"))]
+    rf = run_files(args, inputs=[("input", args.input)], outputs=[("output", args.output)] + extra_out)
+    check_crs(args)
+    check_numbers(args, "visibility", "temperature", "pressure", "humidity", "wavelength", "reference_range",
+                  "range_exponent", "max_incidence", "prf", "prf_reference", "normal_cell")
     strip = read_las(args.input)
     traj = load_trajectory_for(args, strip.crs)
+    with rf.transaction():
+        _intensity(args, strip, traj)
+    return 0
+
+
+def _intensity(args, strip, traj) -> None:
+    from ..io.atomic import atomic_write_json
+    from ..radiometry import correct_by_source, write_corrected_strip
+
     res = correct_by_source(strip, traj, progress=None if args.no_progress else progress_bar("intensity"),
                         visibility_km=args.visibility, wavelength_um=args.wavelength,
                         temperature_c=args.temperature, pressure_kpa=args.pressure, humidity_pct=args.humidity,
@@ -128,7 +149,6 @@ def cmd_intensity(args) -> int:
             for b, a in zip(summary["classes_before"], summary["classes_after"]):
                 print(f"  class {b['class']}: {b['mean']:.1f} +- {b['std']:.1f}  ->  {a['mean']:.1f} +- {a['std']:.1f}")
         atomic_write_json(out.with_name(out.stem + "_radiometry.json"), summary)
-    return 0
 
 
 def _load_points(paths, crs=None):
@@ -146,11 +166,31 @@ def _load_points(paths, crs=None):
 
 
 def cmd_raster(args) -> int:
-    from ..raster import GridSpec, bin_points, make_dsm, make_intensity_raster, make_ndsm
-
     if not (args.dsm or args.intensity or args.ndsm):
         raise InputError("nothing to write: give --dsm, --intensity and/or --ndsm output paths")
+    rf = run_files(lists=[("input", args.inputs)],
+                   outputs=[("--dsm", args.dsm), ("--intensity", args.intensity), ("--ndsm", args.ndsm)])
+    check_crs(args)
+    check_numbers(args, "resolution", "fill", "radius", "ground_window", "nodata")
+    if args.bounds:
+        from ..options import check
+
+        for v in args.bounds:
+            check("--bounds", v, "nodata")
+        if not (args.bounds[2] > args.bounds[0] and args.bounds[3] > args.bounds[1]):
+            raise InputError(f"--bounds {' '.join(map(str, args.bounds))}: give MINX MINY MAXX MAXY with "
+                             "MAXX > MINX and MAXY > MINY")
+    if args.intensity_dim is not None and not args.intensity:
+        raise InputError("--intensity-dim needs --intensity (the intensity raster to write)")
     xyz, inten, inten_c, cls, crs = _load_points(args.inputs, args.crs)
+    with rf.transaction():
+        _raster(args, xyz, inten, inten_c, cls, crs)
+    return 0
+
+
+def _raster(args, xyz, inten, inten_c, cls, crs) -> None:
+    from ..raster import GridSpec, bin_points, make_dsm, make_intensity_raster, make_ndsm
+
     if args.bounds:
         grid = GridSpec.from_bounds(*args.bounds, args.resolution, crs)
     else:
@@ -172,7 +212,14 @@ def cmd_raster(args) -> int:
         else:
             from ..io.las import read_las
 
-            vals = np.concatenate([np.asarray(read_las(p).dims[dim], float) for p in args.inputs])
+            parts = []
+            for p in args.inputs:
+                dims = read_las(p).dims
+                if dim not in dims:
+                    raise InputError(f"--intensity-dim {dim}: {p} has no such dimension (it has "
+                                     f"{', '.join(sorted(dims))}); choose one of them")
+                parts.append(np.asarray(dims[dim], float))
+            vals = np.concatenate(parts)
         make_intensity_raster(xyz, vals, grid=grid, window_size=args.fill, radius=args.radius, bins=bins).write(
             args.intensity, nodata=args.nodata)
         print(f"{args.intensity}: mean {dim} per cell")
@@ -185,7 +232,6 @@ def cmd_raster(args) -> int:
         make_ndsm(xyz, grid=grid, ground_mask=ground, window_m=args.ground_window,
                   window_size=args.fill, bins=bins).write(args.ndsm, nodata=args.nodata)
         print(f"{args.ndsm}: nDSM ({'LAS class 2' if ground is not None else 'morphological ground filter'})")
-    return 0
 
 
 def cmd_classify(args) -> int:
@@ -194,6 +240,11 @@ def cmd_classify(args) -> int:
     from ..io.atomic import atomic_write_json
     from ..raster import read_geotiff
 
+    rf = run_files(lists=[("raster", args.rasters)], inputs=[("--training", args.training)],
+                   outputs=[("--out", args.out), ("--signatures", args.signatures)])
+    check_numbers(args, "reject")
+    priors = _pairs(args.priors, float)
+    names = _pairs(args.names, str)
     stack, grid = read_stack(args.rasters)
     tpath = Path(args.training)
     if tpath.suffix.lower() in (".tif", ".tiff", ".img", ".vrt"):
@@ -203,16 +254,16 @@ def cmd_classify(args) -> int:
     else:
         labels = labels_from_vector(tpath, args.field, grid)
     X, y = training_samples(stack, labels)
-    clf = MaximumLikelihoodClassifier(priors=_pairs(args.priors, float), reject_probability=args.reject).fit(X, y)
+    clf = MaximumLikelihoodClassifier(priors=priors, reject_probability=args.reject).fit(X, y)
     classes = classify_stack(clf, stack)
-    names = _pairs(args.names, str)
-    write_class_raster(args.out, classes, grid, names=names)
     sig = clf.signatures(names=names, band_names=[Path(p).stem for p in args.rasters])
+    with rf.transaction():
+        write_class_raster(args.out, classes, grid, names=names)
+        if args.signatures:
+            atomic_write_json(args.signatures, {"classes": sig, "priors": np.exp(clf.log_priors_).tolist()})
     for s in sig:
         print(f"class {s['class']} ({s['name']}): {s['n']} training pixels, mean "
               + ", ".join(f"{m:.2f}" for m in s["mean"]))
-    if args.signatures:
-        atomic_write_json(args.signatures, {"classes": sig, "priors": np.exp(clf.log_priors_).tolist()})
     print(f"{args.out}: {classes.shape[1]} x {classes.shape[0]} class raster")
     return 0
 
@@ -222,15 +273,18 @@ def cmd_accuracy(args) -> int:
     from ..io.atomic import atomic_write_json
     from ..raster import read_geotiff
 
+    rf = run_files(inputs=[("classes", args.classes), ("--check", args.check)],
+                   outputs=[("--json", args.json)])
+    names = _pairs(args.names, str) or {}
     arr, grid = read_geotiff(args.classes)
     xy, ref, wkt = points_from_vector(args.check, args.field)
     got = sample_raster(arr, grid, to_grid_crs(xy, wkt, grid))
     got = np.where(np.isfinite(got), got, 0)
     labels = sorted(set(np.unique(got[got > 0]).astype(int).tolist()) | set(np.unique(ref[ref > 0]).tolist()))
     cm = confusion_matrix(got, ref, labels=labels)
-    names = _pairs(args.names, str) or {}
     rep = accuracy_report(cm, labels=labels, names=[names.get(v, str(v)) for v in labels])
     print(rep.text())
     if args.json:
-        atomic_write_json(args.json, rep.to_dict())
+        with rf.transaction():
+            atomic_write_json(args.json, rep.to_dict())
     return 0

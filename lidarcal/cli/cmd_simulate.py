@@ -1,7 +1,7 @@
 """``lidarcal simulate``: write a simulated LiDAR mission (strips, trajectory, control, truth)."""
 from __future__ import annotations
 
-from .common import add_common, progress_bar
+from .common import add_common, check_numbers, progress_bar, run_files
 
 
 def register(sub) -> None:
@@ -40,9 +40,15 @@ def _run(args) -> int:
             overrides[key.strip()] = json.loads(value)
         except json.JSONDecodeError:
             raise InputError(f"--set {item!r}: the value is not JSON (quote strings: key='\"text\"')") from None
+    check_numbers(args, "seed", "workers")
     workers = args.workers
-    if workers < 1:
-        raise InputError("--workers must be at least 1")
+    biases_file = None
+    if args.biases and not args.biases.strip().startswith("{") and args.biases.strip().lower() != "zero":
+        biases_file = args.biases
+    run_files(inputs=[("--biases", biases_file)], folders=[("--out", args.out)])
+    from ..simulate.run import resolve_biases
+
+    resolve_biases(args.biases)   # NaN/unknown biases refused before the folder is created
     m = simulate(preset=args.preset, out_dir=args.out, seed=args.seed, biases=args.biases,
                  overrides=overrides or None, progress=progress_bar("simulate", not args.no_progress),
                  workers=workers)

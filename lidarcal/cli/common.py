@@ -57,3 +57,80 @@ def load_trajectory_for(args, strip_crs=None):
     from ..trajectory import read_trajectory
 
     return read_trajectory(args.trajectory, crs=getattr(args, "crs", None) or strip_crs)
+
+
+# -- the output guard and the option checks every command runs before any work ------------------
+def check_numbers(args, *names) -> None:
+    """Range-check numeric options of ``args`` with :mod:`lidarcal.options` (``--name`` in messages)."""
+    from ..options import validate
+
+    validated = validate({n: getattr(args, n, None) for n in names}, prefix="--")
+    for n, v in validated.items():
+        setattr(args, n, v)
+
+
+def check_crs(args, name: str = "crs") -> None:
+    """A ``--crs`` pyproj understands, or one ``InputError`` line."""
+    text = getattr(args, name, None)
+    if not text:
+        return
+    import pyproj
+
+    from ..errors import InputError
+
+    try:
+        pyproj.CRS.from_user_input(text)
+    except (pyproj.exceptions.CRSError, ValueError, TypeError) as exc:
+        raise InputError(f"--crs {text!r} is not a coordinate reference system pyproj knows ({exc}); "
+                         "give e.g. EPSG:32611") from None
+
+
+def run_files(args=None, *, inputs=(), lists=(), outputs=(), folders=()):
+    """Check a run's files with :class:`lidarcal.io.outputs.RunFiles` (before any work) and
+    return it; ``with rf.transaction():`` then writes all outputs together.
+
+    ``inputs``/``outputs``/``folders``: (label, path) pairs (None paths skipped); ``lists``:
+    (label, paths) lists in which a file may not appear twice. The trajectory of ``args`` is
+    added as an input when present."""
+    from ..io.outputs import RunFiles
+
+    rf = RunFiles()
+    for label, paths in lists:
+        rf.input_list(label, paths)
+    for label, p in inputs:
+        rf.input(label, p)
+    if args is not None and getattr(args, "trajectory", None):
+        rf.input("--trajectory", args.trajectory)
+    for label, p in outputs:
+        rf.output(label, p)
+    for label, p in folders:
+        rf.folder(label, p)
+    return rf.check()
+
+
+def dropped_control(control, strips, warn: bool = True) -> dict:
+    """Control points the calibration cannot use: without a finite x, y and z, or farther than
+    5 m from every strip point (outside the strips). Counted for the warning and calibration.json."""
+    import numpy as np
+    from scipy.spatial import cKDTree
+
+    xyz = np.asarray(control.xyz, float)
+    bad = ~np.all(np.isfinite(xyz), axis=1)
+    outside = np.zeros(len(xyz), bool)
+    ok = ~bad
+    if ok.any():
+        thin = np.vstack([s.xyz[:: max(1, s.n // 50_000), :2] for s in strips])
+        d, _ = cKDTree(thin).query(xyz[ok, :2], k=1)
+        outside[np.flatnonzero(ok)[d > 5.0]] = True
+    ids = np.asarray(control.ids).astype(str)
+    out = {"control_total": int(len(xyz)), "control_nan": int(bad.sum()),
+            "control_outside": int(outside.sum()), "control_nan_ids": ids[bad].tolist(),
+            "control_outside_ids": ids[outside].tolist()}
+    n_drop = out["control_nan"] + out["control_outside"]
+    if warn and n_drop:
+        msg = (f"{n_drop} of {out['control_total']} control points are not used: {out['control_nan']} "
+               f"without finite x, y, z ({', '.join(out['control_nan_ids'][:10]) or '-'}), "
+               f"{out['control_outside']} outside the strips ({', '.join(out['control_outside_ids'][:10]) or '-'})")
+        out["message"] = msg
+        logging.getLogger("lidarcal").warning(msg)
+    return out

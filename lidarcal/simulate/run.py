@@ -107,6 +107,9 @@ def resolve_biases(biases) -> dict:
             out[k] = float(v)
         except (TypeError, ValueError):
             raise InputError(f"bias {k} must be a number, got {v!r}") from None
+        if isinstance(v, bool) or not np.isfinite(out[k]):
+            raise InputError(f"bias {k} must be a finite number, got {v!r} (m for dX dY dZ dr, rad "
+                             "for dw dphi dk, unitless dS)")
     return out
 
 
@@ -228,6 +231,8 @@ def simulate_strip(line, scene, settings, biases, rng, extinction, progress=None
 
 
 def _rngs(seed):
+    if isinstance(seed, bool) or int(seed) != seed or int(seed) < 0:
+        raise InputError(f"seed must be a non-negative integer, got {seed!r}")
     return [np.random.default_rng(s) for s in np.random.SeedSequence(int(seed)).spawn(4)]
 
 
