@@ -195,7 +195,7 @@ class CalibrationResult:
             raise InputError(f"not a lidarcal calibration file (missing {exc}); produce one with "
                              "`lidarcal calibrate`") from exc
         # values must be finite numbers and the covariance 8 x 8 (a text value or NaN would be
-        # written as INT_MIN coordinates by apply; docs/cli.md "Inputs and outputs")
+        # written as INT_MIN coordinates by apply; docs/inputs-outputs.md)
         fix = "; use a calibration.json written by `lidarcal calibrate`"
         for n, v in zip(PARAM_NAMES, delta):
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):

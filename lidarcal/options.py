@@ -12,7 +12,7 @@ which call it): every number must be finite and inside its physical range, e.g.
 Rules are keyed by the engine's keyword names (``humidity_pct``, ``max_distance``, ...);
 :data:`ALIASES` maps the CLI flags, pdalargs keys and Processing parameter names that differ.
 A violation raises :class:`lidarcal.errors.InputError` naming the option, the value, the range
-and what to do (docs/cli.md, "Options").
+and what to do (docs/inputs-outputs.md, "Options").
 """
 from __future__ import annotations
 
@@ -129,7 +129,7 @@ RULES = {
     "attitude_sigma_deg": _pos("deg"),
     "position_sigma_m": _nonneg("m"),
     "vertical_sigma_m": _nonneg("m"),
-    # rasters (writers.gdal conventions; docs/rasters.md)
+    # rasters (writers.gdal conventions; docs/pdal.md)
     "resolution": _pos("m", "cell size"),
     "fill": _count(0, "cells"),
     "radius": _pos("m"),

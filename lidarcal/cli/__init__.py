@@ -7,7 +7,7 @@ Every failure ends in one line ``lidarcal: error: ...`` on stderr and exit code 
 traceback (``-v`` adds it): engine errors (:class:`lidarcal.errors.LidarcalError`), argument
 errors (argparse's usage block is replaced by one line and a pointer to ``--help``), operating
 system errors (permission, disk full, a folder where a file was expected) and, as a last
-resort, any unexpected exception (docs/cli.md, "Errors").
+resort, any unexpected exception (docs/inputs-outputs.md, "Errors").
 """
 from __future__ import annotations
 

@@ -108,7 +108,7 @@ def run_calibrate(args) -> int:
     from ..io.las import read_strips
     from ..options import calibration_options
 
-    # before any work: files, options, numbers (docs/cli.md, "Inputs and outputs")
+    # before any work: files, options, numbers (docs/inputs-outputs.md)
     rf = run_files(args, lists=[("strip", args.strips)], inputs=[("--control", args.control)],
                    outputs=[("--out", args.out), ("--report", args.report)])
     check_crs(args)

@@ -43,7 +43,7 @@ def run(args) -> int:
         check(f"uncertainty {k}", v, "vertical_sigma_m")   # finite, >= 0
     if not any(float(v) > 0 for v in unc.values()):
         raise InputError(f"{args.uncertainty} gives no non-zero uncertainty (every TPU would be 0); give "
-                         "the sensor's a-priori sigmas (docs/tpu.md)")
+                         "the sensor's a-priori sigmas (docs/inputs-outputs.md)")
     progress = None if getattr(args, "no_progress", False) else progress_bar("tpu")
     with rf.transaction():
         s = tpu_file(args.input, args.output, args.trajectory, args.uncertainty, crs=args.crs,

@@ -35,7 +35,7 @@ def _read_pipeline_text(path) -> None:
                          ".json file (point clouds go in its readers' filename)") from None
 
 
-def _pipeline_files(stages, metadata=None):
+def _pipeline_files(stages, metadata=None, source=None, strict=True):
     """The output guard for a pipeline: readers' files and stage input files are inputs, writers'
     files, stage outputs and ``--metadata`` are outputs (checked before the pipeline runs)."""
     import json as _json
@@ -65,8 +65,32 @@ def _pipeline_files(stages, metadata=None):
                     if isinstance(args.get(k), str) and args[k]:
                         rf.output(f"{s.key} pdalargs {k}", args[k])
     rf.input_list("reader filename", readers)
+    if source is not None and not str(source).lstrip().startswith(("{", "[")):
+        rf.input("pipeline", source)
     rf.output("--metadata", metadata)
-    return rf.check()
+    rf.check(inputs_exist=strict)
+    if not strict:   # `pipeline check` of a template: its files need not exist yet
+        return rf
+    for s in stages:
+        if s.type == "readers.las" and s.options.get("filename"):
+            _check_las_header(s.options["filename"])
+    return rf
+
+
+def _check_las_header(path) -> None:
+    """A reader's LAS/LAZ must open and hold points (read_las's rule), checked before running."""
+    import laspy
+
+    from ..errors import InputError
+
+    try:
+        with laspy.open(str(path)) as fh:
+            n = fh.header.point_count
+    except Exception as exc:  # laspy raises several types for non-LAS bytes
+        raise InputError(f"reader filename {path} is not a readable LAS/LAZ file ({exc}); check the "
+                         "file") from None
+    if n == 0:
+        raise InputError(f"reader filename {path} holds no points; give a point cloud with points")
 
 
 def register(sub) -> None:
@@ -107,7 +131,7 @@ def _run(args) -> int:
     from ..pipeline import parse_pipeline, pipeline_nodes
 
     _read_pipeline_text(args.file)
-    rf = _pipeline_files(parse_pipeline(pipeline_nodes(args.file, args.overrides)), args.metadata)
+    rf = _pipeline_files(parse_pipeline(pipeline_nodes(args.file, args.overrides)), args.metadata, args.file)
     with rf.transaction():
         res = run_pipeline(args.file, overrides=args.overrides, backend=args.backend,
                            progress=None if args.no_progress else progress_bar("pipeline"))
@@ -130,7 +154,7 @@ def _check(args) -> int:
     _read_pipeline_text(args.file)
     stages = parse_pipeline(pipeline_nodes(args.file, args.overrides))
     check_supported(stages)
-    _pipeline_files(stages)
+    _pipeline_files(stages, source=args.file, strict=False)
     for s in stages:
         ins = ", ".join(i.key for i in s.inputs)
         print(f"{s.index:2d} {s.type:15s} {s.tag or '-':18s} <- {ins or '-'}")

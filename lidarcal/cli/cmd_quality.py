@@ -73,7 +73,7 @@ def cmd_quality(args) -> int:
     if args.corrected and len(args.corrected) != len(args.strips):
         raise InputError(f"--corrected gives {len(args.corrected)} files for {len(args.strips)} strips; give "
                          "one corrected strip per strip, in the same order")
-    # every input and output checked before any work (docs/cli.md, "Inputs and outputs")
+    # every input and output checked before any work (docs/inputs-outputs.md)
     rf = run_files(args, lists=[("strip", args.strips), ("--corrected", args.corrected or [])],
                    inputs=[("--control", args.control), ("--calibration", args.calibration)],
                    outputs=[("--out", args.out), ("--report", args.report)],

@@ -4,7 +4,7 @@ A failed or cancelled run leaves no half-written file, and an existing file of t
 survives until the new one is complete. Inside :func:`output_transaction` (used by every
 command through :mod:`lidarcal.io.outputs`) the completed temporary files are not renamed
 at once but all together when the transaction ends, so a run that fails after writing its
-first output leaves none of them (docs/cli.md, "Inputs and outputs").
+first output leaves none of them (docs/inputs-outputs.md).
 """
 from __future__ import annotations
 
@@ -60,6 +60,9 @@ class OutputTransaction:
 
 
 _TRANSACTION: contextvars.ContextVar = contextvars.ContextVar("lidarcal_output_transaction", default=None)
+# depth of nested atomic_path blocks: only the outermost one is staged (an inner one writes the
+# outer one's temporary file, which the writer may read back before its block ends)
+_DEPTH: contextvars.ContextVar = contextvars.ContextVar("lidarcal_atomic_depth", default=0)
 
 
 @contextlib.contextmanager
@@ -111,12 +114,17 @@ def atomic_path(path, *, overwrite: bool = True) -> Iterator[Path]:
     os.close(fd)
     os.unlink(tmp)  # writers (laspy, GDAL) want to create the file themselves
     tmp_path = Path(tmp)
+    depth = _DEPTH.get()
+    token = _DEPTH.set(depth + 1)
     try:
-        yield tmp_path
+        try:
+            yield tmp_path
+        finally:
+            _DEPTH.reset(token)
         if not tmp_path.exists():
             raise InputError(f"nothing was written for {path}")
         tx = _TRANSACTION.get()
-        if tx is not None:
+        if tx is not None and depth == 0:
             tx.stage(tmp_path, path)
         else:
             os.replace(tmp_path, path)

@@ -14,7 +14,7 @@ work, refuses
 
 :func:`RunFiles.transaction` then stages every output written with
 :func:`lidarcal.io.atomic.atomic_path` and renames them together at the end: a run that fails
-half-way leaves no new file and every older output intact (docs/cli.md, "Inputs and outputs").
+half-way leaves no new file and every older output intact (docs/inputs-outputs.md).
 """
 from __future__ import annotations
 
@@ -143,7 +143,7 @@ class RunFiles:
                 il, ip = in_paths.get(real) or in_nodes[_inode(path)]
                 how = "is" if real in in_paths else "is a hard link of"
                 raise InputError(f"{label} {p} {how} the input file {ip} ({il}); inputs are never "
-                                 "overwritten: choose another output path")
+                                 "modified: choose another output path")
             key = _inode(path) if path.exists() else None
             for k in (real, key):
                 if k is not None and k in out_seen:
