@@ -59,7 +59,8 @@ class Rule:
         except (TypeError, ValueError):
             raise InputError(f"{name} must be a number, got {value!r}") from None
         if not math.isfinite(x):
-            raise InputError(f"{name} = {value!r} is not a finite number; give a value {self.describe()}")
+            want = "a finite number" if self.lo is None and self.hi is None else f"a value {self.describe()}"
+            raise InputError(f"{name} = {value!r} is not a finite number; give {want}")
         if self.integer and x != int(x):
             raise InputError(f"{name} must be a whole number, got {value!r}")
         bad = ((self.lo is not None and (x < self.lo or (self.lo_open and x == self.lo)))
@@ -156,7 +157,7 @@ ALIASES = {
     "humidity": "humidity_pct", "temperature": "temperature_c", "pressure": "pressure_kpa",
     "visibility": "visibility_km", "wavelength": "wavelength_um", "max_incidence": "max_incidence_deg",
     "set_step": "rel_step", "reject": "reject_probability", "gnss_tau": "gnss_tau_s",
-    "ins_tau": "ins_tau_s", "cell": "resolution", "window": "ground_window",
+    "ins_tau": "ins_tau_s", "cell": "resolution", "window": "fill",
     "ref_range": "reference_range", "exponent": "range_exponent",
 }
 
@@ -261,3 +262,17 @@ def calibration_options(options: Mapping, prefix: str = "") -> dict:
         raise InputError(f"unknown calibration option(s) {', '.join(unknown)}; known: "
                          f"{', '.join(sorted(DEFAULTS))} (docs/calibration.md)")
     return validate(options, prefix=prefix)
+
+
+def check_parameter_numbers(numbers: Mapping) -> None:
+    """Processing parameters: name -> (value, default). Every value must be finite; a value other
+    than its default is range-checked with the rule of its (lower-case) name."""
+    for name, (value, default) in numbers.items():
+        if value is None:
+            continue
+        FINITE.check(name, value)
+        if default is not None and value == default:
+            continue
+        rule = rule_for(name)
+        if rule is not None:
+            rule.check(name, value)

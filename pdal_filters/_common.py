@@ -46,6 +46,14 @@ def stage_args(stage: str, pdalargs, keys: dict, required=("trajectory",)) -> di
     out.update(pdalargs)
     if out["time_system"] not in (None, "week", "adjusted"):
         raise InputError(f"lidarcal {stage} stage: time_system must be 'week' or 'adjusted', got {out['time_system']!r}")
+    # the engine's option ranges and output guard, shared with the CLI and QGIS (docs/inputs-outputs.md)
+    from lidarcal.io.outputs import check_parameters
+    from lidarcal.options import validate
+
+    out = validate(out, prefix=f"lidarcal {stage} stage: pdalargs ")
+    files = [(k, out[k]) for k in ("trajectory", "calibration", "control", "uncertainty") if isinstance(out.get(k), str)]
+    outputs = [(k, out[k]) for k in ("output", "sets_output") if isinstance(out.get(k), str) and out[k]]
+    check_parameters(inputs=[(f"pdalargs {k}", v) for k, v in files], outputs=[(f"pdalargs {k}", v) for k, v in outputs])
     return out
 
 

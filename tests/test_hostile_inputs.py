@@ -259,6 +259,23 @@ case("pipeline-metadata-folder", "folder", "pipeline", "run", "pipe.json", "--me
 case("pipeline-folder", "folder", "pipeline", "run", "adir")
 case("pipeline-unwritable", "unwritable", "pipeline", "run", "pipe.json", "--metadata", "ro/m.json")
 case("pipeline-duplicate", "duplicate", "pipeline", "run", "pipe_dup.json")
+# the lidarcal filters.python stages: pdalargs checked by the same rules and guard
+REPO = Path(__file__).resolve().parents[1]
+PINT = ["pipeline", "run", str(REPO / "pipelines" / "intensity.json"), "--backend", "embedded",
+        "--set", "readers.las.filename=s1.laz", "--set", "writers.las.filename=pout.laz",
+        "--set", "intensity.pdalargs.trajectory=traj.out"]
+PCAL = ["pipeline", "run", str(REPO / "pipelines" / "calibrate.json"), "--backend", "embedded",
+        "--set", "readers.las.filename=s1.laz", "--set", "calibrate.pdalargs.trajectory=traj.out"]
+case("pipeline-stage-humidity", "range", *PINT, "--set", "intensity.pdalargs.humidity_pct=150")
+case("pipeline-stage-temperature", "range", *PINT, "--set", "intensity.pdalargs.temperature_c=-300")
+case("pipeline-stage-visibility-nan", "nan", *PINT, "--set", "intensity.pdalargs.visibility_km=nan")
+case("pipeline-stage-traj-missing", "missing", *PINT, "--set", "intensity.pdalargs.trajectory=nope.out")
+case("pipeline-stage-out-traj", "out_is_input", *PCAL, "--set", "calibrate.pdalargs.output=traj.out")
+case("pipeline-stage-out-control", "out_is_input", *PCAL, "--set", "calibrate.pdalargs.control=control.csv",
+     "--set", "calibrate.pdalargs.output=control.csv")
+case("pipeline-stage-iterations-0", "range", *PCAL, "--set", "calibrate.pdalargs.output=c.json",
+     "--set", "calibrate.pdalargs.iterations=0")
+case("pipeline-stage-out-nodir", "folder", *PCAL, "--set", "calibrate.pdalargs.output=nodir/c.json")
 # -- demo ------------------------------------------------------------------------------------
 case("demo-out-file", "folder", "demo", "--preset", "small", "--out", "afile")
 case("demo-seed-neg", "range", "demo", "--preset", "small", "--out", "dem", "--seed", "-1")
@@ -624,3 +641,47 @@ def test_pipeline_outputs_staged_until_metadata_written(work, tmp_path, monkeypa
                "--no-progress"])
     assert rc == 0, capsys.readouterr().err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["m.json", "o.laz", "p.json"]
+
+
+# -- the Processing algorithms: QgsProcessingException, nothing written ---------------------------
+QGIS_CASES = [
+    ("dsm-duplicate", "dsm", {"STRIPS": ["s1.laz", "s1.laz"], "OUTPUT": "d.tif"}),
+    ("dsm-cell-nan", "dsm", {"STRIPS": ["s1.laz"], "CELL": float("nan"), "OUTPUT": "d.tif"}),
+    ("dsm-out-input", "dsm", {"STRIPS": ["s1.laz", "s2.laz"], "OUTPUT": "s2.laz"}),
+    ("dsm-out-nodir", "dsm", {"STRIPS": ["s1.laz"], "OUTPUT": "nodir/d.tif"}),
+    ("classify-out-input", "classify", {"RASTERS": ["h.tif", "i.tif"], "TRAINING_RASTER": "train.tif",
+                                        "OUTPUT": "h.tif"}),
+    ("accuracy-out-under-file", "accuracy", {"CLASSIFICATION": "train.tif", "REFERENCE_RASTER": "train.tif",
+                                             "OUTPUT": "afile/r.html"}),
+]
+
+
+@pytest.mark.parametrize("cid,alg,params", QGIS_CASES, ids=[c[0] for c in QGIS_CASES])
+def test_processing_algorithms_refuse(work, cid, alg, params, monkeypatch):
+    pytest.importorskip("qgis.core")
+    sys.path.insert(0, str(REPO / "tests"))
+    sys.path.insert(0, str(REPO))
+    import qgis_harness
+    from qgis.core import QgsProcessingException
+
+    qgis_harness.start_qgis()
+    import processing
+    import qgis_plugin
+    from qgis.core import QgsApplication
+
+    if QgsApplication.processingRegistry().providerById("lidarcal") is None:
+        plug = qgis_plugin.classFactory(qgis_harness.StubIface())
+        plug.initGui()
+    monkeypatch.chdir(work)
+    absolute = {k: ([str(work / p) for p in v] if isinstance(v, list) else
+                    (str(work / v) if isinstance(v, str) else v)) for k, v in params.items()}
+    before = snapshot(work)
+    try:
+        with pytest.raises(QgsProcessingException) as exc:
+            processing.run("lidarcal:" + alg, absolute)
+        msg = str(exc.value)
+        assert "\n" not in msg.strip() and "Traceback" not in msg, msg
+        after = snapshot(work)
+        assert sorted(set(after) - set(before)) == [] and all(after.get(k) == v for k, v in before.items())
+    finally:
+        restore(work)

@@ -381,7 +381,8 @@ def test_bad_inputs_raise_clear_processing_errors(plugin, synthetic, tmp_path):
 
 
 def test_cancel_inside_the_strip_loop(plugin, small_mission, tmp_path):
-    """Cancelling while the second strip is processed stops before the others are written."""
+    """Cancelling while the second strip is processed stops, and no strip is written (the outputs
+    of a run are renamed together at its end: docs/inputs-outputs.md)."""
     from qgis.core import QgsProcessingException, QgsProcessingFeedback
     fb = QgsProcessingFeedback()
     fb.progressChanged.connect(lambda v: fb.cancel() if v > 30 else None)
@@ -390,7 +391,7 @@ def test_cancel_inside_the_strip_loop(plugin, small_mission, tmp_path):
                                   "TRAJECTORY": str(small_mission.sbet_path), "OUTPUT": str(tmp_path / "ic")},
             feedback=fb)
     written = list((tmp_path / "ic").glob("*.laz"))
-    assert 1 <= len(written) < len(small_mission.strip_paths)
+    assert written == []
     assert not list((tmp_path / "ic").glob(".*part*"))  # no half-written file left
 
 

@@ -189,3 +189,24 @@ def guard(inputs=(), outputs=(), folders=(), groups=()) -> RunFiles:
     for label, p in folders:
         rf.folder(label, p)
     return rf.check()
+
+
+def check_parameters(inputs=(), lists=(), outputs=(), folders=(), numbers=None) -> RunFiles:
+    """The guard for an adapter's parameters (the Processing algorithms): ``inputs``/``outputs``/
+    ``folders`` (name, path), ``lists`` (name, [paths]) in which no file may appear twice,
+    ``numbers`` name -> (value, default) checked with :mod:`lidarcal.options` by their names (a
+    value equal to its default passes: defaults may be sentinels such as 0 = automatic)."""
+    from ..options import check_parameter_numbers
+
+    rf = RunFiles()
+    for label, paths in lists:
+        rf.input_list(label, paths)
+    for label, p in inputs:
+        rf.input(label, p)
+    for label, p in outputs:
+        rf.output(label, p)
+    for label, p in folders:
+        rf.folder(label, p)
+    rf.check(inputs_exist=False)
+    check_parameter_numbers(numbers or {})
+    return rf

@@ -66,10 +66,34 @@ class LidarcalAlgorithm(QgsProcessingAlgorithm):
     # -- running -------------------------------------------------------------------------------
     def processAlgorithm(self, parameters, context, feedback):
         bridge.ensure_engine_path()
-        result = bridge.engine_call(self.compute, parameters, context, feedback)
-        if feedback is not None and feedback.isCanceled():
-            raise QgsProcessingException(tr("cancelled by the user; outputs may be incomplete"))
+        bridge.engine_call(self.guard_parameters, parameters, context)   # before any work
+        with bridge.engine("io.atomic").output_transaction():            # outputs renamed together
+            result = bridge.engine_call(self.compute, parameters, context, feedback)
+            if feedback is not None and feedback.isCanceled():
+                raise QgsProcessingException(tr("cancelled by the user; nothing was written"))
         return result
+
+    def guard_parameters(self, parameters, context):
+        """The engine's output guard and option checks (lidarcal.io.outputs, lidarcal.options)
+        on this algorithm's file, folder and number parameters (docs/inputs-outputs.md)."""
+        files = {"inputs": [], "lists": [], "outputs": [], "folders": [], "numbers": {}}
+        for p in self.parameterDefinitions():
+            name, kind = p.name(), p.type()
+            if parameters.get(name) in (None, ""):
+                continue
+            if kind == "file":
+                files["inputs"].append((name, self.parameterAsFile(parameters, name, context)))
+            elif kind == "raster" and self.parameterAsRasterLayer(parameters, name, context) is not None:
+                files["inputs"].append((name, self.parameterAsRasterLayer(parameters, name, context).source()))
+            elif kind == "multilayer":
+                files["lists"].append((name, [str(v) for v in self.parameterAsFileList(parameters, name, context)]))
+            elif kind in ("fileDestination", "rasterDestination", "vectorDestination"):
+                files["outputs"].append((name, self.parameterAsFileOutput(parameters, name, context)))
+            elif kind == "folderDestination":
+                files["folders"].append((name, self.parameterAsString(parameters, name, context)))
+            elif kind == "number":
+                files["numbers"][name] = (self.parameterAsDouble(parameters, name, context), p.defaultValue())
+        bridge.engine("io.outputs").check_parameters(**files)
 
     def compute(self, parameters, context, feedback):  # pragma: no cover - abstract
         raise NotImplementedError
