@@ -685,3 +685,51 @@ def test_processing_algorithms_refuse(work, cid, alg, params, monkeypatch):
         assert sorted(set(after) - set(before)) == [] and all(after.get(k) == v for k, v in before.items())
     finally:
         restore(work)
+
+
+def test_quality_counts_dropped_control_points(work, tmp_path, monkeypatch, capsys, caplog):
+    """Control points with NaN or outside the strips: one warning and counts in quality.json."""
+    from lidarcal.cli import main
+
+    rows = (work / "control.csv").read_text().splitlines()
+    (tmp_path / "ctrl.csv").write_text("\n".join(rows[:4] + ["BADNAN,,5455347.4,49.0", "FAR,1000.0,1000.0,49.0"])
+                                       + "\n")
+    monkeypatch.chdir(work)
+    rc = main(["quality", "s1.laz", "s2.laz", "--control", str(tmp_path / "ctrl.csv"),
+               "--out", str(tmp_path / "q.json"), "--max-points", "2000", "--no-progress"])
+    assert rc == 0, capsys.readouterr().err
+    q = json.loads((tmp_path / "q.json").read_text())
+    d = q["control_before"]["dropped"]
+    assert d["control_total"] == 5 and d["control_nan_ids"] == ["BADNAN"] and "FAR" in d["control_outside_ids"]
+    assert any("control points are not used" in w for w in q["warnings"])
+    assert any("control points are not used" in r.getMessage() for r in caplog.records)
+
+
+def test_calibrate_counts_dropped_control_points_and_pairs(work, tmp_path, monkeypatch, capsys, caplog):
+    """The same counts in calibration.json (inputs.dropped) and one warning (a cheap calibration:
+    one iteration on few tiles; the numbers are not the point here)."""
+    from lidarcal.cli import main
+
+    rows = (work / "control.csv").read_text().splitlines()
+    (tmp_path / "ctrl.csv").write_text("\n".join(rows[:4] + ["BADNAN,,5455347.4,49.0", "FAR,1000.0,1000.0,49.0"])
+                                       + "\n")
+    monkeypatch.chdir(work)
+    fast = ["iterations=1", "max_tiles_per_pair=3", "nuisance=False", "max_points_per_pair=3000", "min_pairs=20"]
+    rc = main(["calibrate", "s1.laz", "s2.laz", *T, "--control", str(tmp_path / "ctrl.csv"),
+               "--out", str(tmp_path / "c.json"), "--no-progress"] + [a for o in fast for a in ("--option", o)])
+    assert rc == 0, capsys.readouterr().err
+    d = json.loads((tmp_path / "c.json").read_text())["inputs"]["dropped"]
+    assert (d["control_total"], d["control_nan"], d["control_nan_ids"]) == (5, 1, ["BADNAN"])
+    assert "FAR" in d["control_outside_ids"]
+    assert d["pairs"]["candidates"] == 1 and d["pairs"]["used"] + d["pairs"]["without_correspondences"] == 1
+    assert sum("control points are not used" in r.getMessage() for r in caplog.records) == 1
+
+
+def test_verbose_adds_the_traceback_and_still_ends_in_one_error_line(work, monkeypatch, capsys):
+    from lidarcal.cli import main
+
+    monkeypatch.chdir(work)
+    assert main(["geometry", "s1.laz", "s1.laz", *T, "-v"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert any(ln.startswith("Traceback") for ln in err)
+    assert err[-1].startswith("lidarcal: error: output s1.laz is the input file s1.laz")

@@ -105,15 +105,21 @@ def cmd_quality(args) -> int:
             res.warnings.append(dropped["message"])
         if res.control_before is not None:
             res.control_before["dropped"] = {k: v for k, v in dropped.items() if k != "message"}
-    with rf.transaction():
-        if args.out:
-            res.save(args.out)
-        if args.profiles:
-            for pth in res.save_profiles(args.profiles):
-                log.info("wrote %s", pth)
-        if args.report:
-            rep = Report("lidarcal quality: relative and absolute accuracy")
-            res.report(rep)
-            rep.save(args.report)
+    new_folder = Path(args.profiles) if args.profiles and not Path(args.profiles).exists() else None
+    try:
+        with rf.transaction():
+            if args.out:
+                res.save(args.out)
+            if args.profiles:
+                for pth in res.save_profiles(args.profiles):
+                    log.info("wrote %s", pth)
+            if args.report:
+                rep = Report("lidarcal quality: relative and absolute accuracy")
+                res.report(rep)
+                rep.save(args.report)
+    except BaseException:
+        if new_folder is not None and new_folder.is_dir() and not any(new_folder.iterdir()):
+            new_folder.rmdir()   # the profile folder this run created: a failure leaves nothing
+        raise
     _print_summary(res)
     return 0
