@@ -50,6 +50,7 @@ for bad, cat in (("nope.laz", "missing"), ("empty.laz", "empty"), ("trunc.laz", 
     case(f"geometry-{cat}", cat, "geometry", bad, "o.laz", *T)
 case("geometry-traj-missing", "missing", "geometry", "s1.laz", "o.laz", "-t", "nope.out")
 case("geometry-traj-text", "text", "geometry", "s1.laz", "o.laz", "-t", "text.laz")
+case("geometry-gpstime-nan", "nan", "geometry", "nan_t.laz", "o.laz", *T)
 case("geometry-dt-nan", "nan", "geometry", "s1.laz", "o.laz", *T, "--dt", "nan")
 case("geometry-dt-zero", "range", "geometry", "s1.laz", "o.laz", *T, "--dt", "0")
 case("geometry-dt-neg", "range", "geometry", "s1.laz", "o.laz", *T, "--dt", "-1")
@@ -67,6 +68,7 @@ for bad, cat in (("nope.laz", "missing"), ("empty.laz", "empty"), ("trunc.laz", 
                  ("text.laz", "text"), ("zero.laz", "zero"), ("adir", "folder")):
     case(f"calibrate-{cat}", cat, "calibrate", "s1.laz", bad, *T, "--out", "c.json")
 case("calibrate-control-missing", "missing", *CALIB, "--control", "nope.csv", "--out", "c.json")
+case("calibrate-gpstime-nan", "nan", "calibrate", "s1.laz", "nan_t.laz", *T, "--out", "c.json")
 case("calibrate-option-nan", "nan", *CALIB, "--out", "c.json", "--option", "max_distance=nan")
 case("calibrate-gnss-nan", "nan", *CALIB, "--out", "c.json", "--gnss-sigma", "nan,0.03")
 case("calibrate-tau-nan", "nan", *CALIB, "--out", "c.json", "--gnss-tau", "nan")
@@ -97,6 +99,7 @@ for cal, cat in (("nope.json", "missing"), ("empty.json", "empty"), ("cal_nan.js
                  ("cal_text.json", "text"), ("cal_cov1.json", "range"), ("cal_trunc.json", "truncated"),
                  ("cal_list.json", "text"), ("cal_status.json", "range")):
     case(f"apply-calibration-{Path(cal).stem}", cat, "apply", "--calibration", cal, *T, "s1.laz", "o.laz")
+case("apply-gpstime-nan", "nan", "apply", *CAL, *T, "nan_t.laz", "o.laz")
 case("apply-crs", "range", "apply", *CAL, *T, "s1.laz", "o.laz", "--crs", "EPSG:99999")
 case("apply-out-input", "out_is_input", "apply", *CAL, *T, "s1.laz", "s1.laz")
 case("apply-out-calibration", "out_is_input", "apply", *CAL, *T, "s1.laz", "cal.json")
@@ -113,6 +116,7 @@ for bad, cat in (("nope.laz", "missing"), ("empty.laz", "empty"), ("trunc.laz", 
                  ("text.laz", "text"), ("zero.laz", "zero"), ("adir", "folder")):
     case(f"quality-{cat}", cat, "quality", "s1.laz", bad, "--out", "q.json")
 case("quality-control-missing", "missing", *QUAL, "--control", "nope.csv", "--out", "q.json")
+case("quality-gpstime-nan", "nan", "quality", "s1.laz", "nan_t.laz", *T, *CAL, "--out", "q.json")
 case("quality-maxdist-nan", "nan", *QUAL, "--out", "q.json", "--max-distance", "nan")
 case("quality-line-nan", "nan", *QUAL, "--out", "q.json", "--profiles", "pdir", "--profile-line", "nan", "0", "1", "1")
 case("quality-overlap-range", "range", *QUAL, "--out", "q.json", "--min-overlap", "2")
@@ -136,6 +140,7 @@ for bad, cat in (("nope.laz", "missing"), ("empty.laz", "empty"), ("trunc.laz", 
                  ("text.laz", "text"), ("zero.laz", "zero"), ("adir", "folder")):
     case(f"intensity-{cat}", cat, "intensity", bad, "o.laz", *T)
 INT = ["intensity", "s1.laz", "o.laz", *T]
+case("intensity-gpstime-nan", "nan", "intensity", "nan_t.laz", "o.laz", *T)
 case("intensity-visibility-nan", "nan", *INT, "--visibility", "nan")
 case("intensity-temperature-nan", "nan", *INT, "--temperature", "nan")
 case("intensity-humidity-150", "range", *INT, "--humidity", "150")
@@ -211,6 +216,7 @@ for bad, cat in (("nope.laz", "missing"), ("empty.laz", "empty"), ("trunc.laz", 
                  ("text.laz", "text"), ("zero.laz", "zero"), ("adir", "folder")):
     case(f"tpu-{cat}", cat, "tpu", bad, "o.laz", *T, "-u", "unc.json")
 TPU = ["tpu", "s1.laz", "o.laz", *T]
+case("tpu-gpstime-nan", "nan", "tpu", "nan_t.laz", "o.laz", *T, "-u", "unc.json")
 case("tpu-unc-missing", "missing", *TPU, "-u", "nope.json")
 case("tpu-unc-empty", "empty", *TPU, "-u", "empty.json")
 case("tpu-unc-text", "text", *TPU, "-u", "text.laz")
@@ -339,6 +345,10 @@ def work(small_mission):
     zero = laspy.LasData(las.header)
     zero.points = las.points[:0]
     zero.write(d / "zero.laz")
+    t = np.array(las.gps_time)
+    t[::100] = np.nan                                   # a point cloud with NaN GPS times
+    las.gps_time = t
+    las.write(d / "nan_t.laz")
     (d / "empty.json").write_text("")
     (d / "cal.json").write_text(json.dumps(_calibration()))
     (d / "cal_nan.json").write_text(json.dumps(_calibration(float("nan"))))

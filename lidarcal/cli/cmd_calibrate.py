@@ -8,7 +8,7 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
-from .common import (add_trajectory, check_crs, check_numbers, dropped_control, load_trajectory_for, progress_bar,
+from .common import (add_trajectory, check_crs, check_numbers, check_times, dropped_control, load_trajectory_for, progress_bar,
                      run_files)
 
 log = logging.getLogger(__name__)
@@ -117,6 +117,7 @@ def run_calibrate(args) -> int:
     options.update(_option_pairs(args.option))
     options = calibration_options(options, prefix="--option ")
     strips = read_strips(args.strips)
+    check_times(strips)
     traj = load_trajectory_for(args, strips[0].crs)
     control = read_control(args.control) if args.control else None
     dropped = {}
@@ -181,6 +182,7 @@ def run_apply(args) -> int:
     check_crs(args)
     res = CalibrationResult.load(args.calibration)
     strip = read_las(args.input)
+    check_times([strip])
     traj = load_trajectory_for(args, strip.crs)
     xyz, corr, geom = apply_calibration(strip, traj, res, return_geometry=True,
                                         trajectory_errors=args.trajectory_errors)

@@ -6,7 +6,7 @@ import json
 
 import numpy as np
 
-from .common import add_common, add_trajectory, check_crs, check_numbers, load_trajectory_for, run_files
+from .common import add_common, add_trajectory, check_crs, check_numbers, check_times, load_trajectory_for, run_files
 
 
 def register(sub) -> None:
@@ -94,6 +94,7 @@ def _geometry(args) -> int:
     check_crs(args)
     check_numbers(args, "dt")
     s = read_las(args.input)
+    check_times([s])
     traj = load_trajectory_for(args, s.crs)
     g = strip_geometry(s, traj, dt=args.dt)
     with rf.transaction():

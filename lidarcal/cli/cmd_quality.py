@@ -6,7 +6,7 @@ import logging
 from pathlib import Path
 
 from ..errors import InputError
-from .common import (add_trajectory, check_crs, check_numbers, dropped_control, load_trajectory_for, progress_bar,
+from .common import (add_trajectory, check_crs, check_numbers, check_times, dropped_control, load_trajectory_for, progress_bar,
                      run_files)
 
 log = logging.getLogger(__name__)
@@ -86,6 +86,8 @@ def cmd_quality(args) -> int:
         for v in args.profile_line:
             check("--profile-line", v, "nodata")
     strips = read_strips(args.strips)
+    if args.calibration:
+        check_times(strips)
     traj = load_trajectory_for(args, strips[0].crs) if args.trajectory else None
     line = None
     if args.profile_line:

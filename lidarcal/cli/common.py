@@ -134,3 +134,20 @@ def dropped_control(control, strips, warn: bool = True) -> dict:
         out["message"] = msg
         logging.getLogger("lidarcal").warning(msg)
     return out
+
+
+def check_times(strips) -> None:
+    """Refuse strips whose GPS times are not all finite (a NaN time has no trajectory position:
+    the point would be written with garbage coordinates)."""
+    import numpy as np
+
+    from ..errors import InputError
+
+    for s in strips:
+        t = getattr(s, "gps_time", None)
+        if t is None:
+            continue
+        bad = int(np.count_nonzero(~np.isfinite(t)))
+        if bad:
+            raise InputError(f"{s.path or s.name or 'a strip'}: {bad} of {s.n} GPS times are not finite (NaN or "
+                             "inf); repair the point times or drop those points first")
