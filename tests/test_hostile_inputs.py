@@ -51,6 +51,10 @@ for bad, cat in (("nope.laz", "missing"), ("empty.laz", "empty"), ("trunc.laz", 
 case("geometry-traj-missing", "missing", "geometry", "s1.laz", "o.laz", "-t", "nope.out")
 case("geometry-traj-text", "text", "geometry", "s1.laz", "o.laz", "-t", "text.laz")
 case("geometry-gpstime-nan", "nan", "geometry", "nan_t.laz", "o.laz", *T)
+for tr, cat in (("traj_empty.out", "empty"), ("traj_trunc.out", "truncated"), ("traj_nan.csv", "nan")):
+    for cmd in (["geometry", "s1.laz", "o.laz"], ["calibrate", "s1.laz", "s2.laz", "--out", "c.json"],
+                ["apply", *CAL, "s1.laz", "o.laz"], ["intensity", "s1.laz", "o.laz"]):
+        case(f"{cmd[0]}-trajectory-{cat}", cat, *cmd, "-t", tr)
 case("geometry-dt-nan", "nan", "geometry", "s1.laz", "o.laz", *T, "--dt", "nan")
 case("geometry-dt-zero", "range", "geometry", "s1.laz", "o.laz", *T, "--dt", "0")
 case("geometry-dt-neg", "range", "geometry", "s1.laz", "o.laz", *T, "--dt", "-1")
@@ -69,6 +73,10 @@ for bad, cat in (("nope.laz", "missing"), ("empty.laz", "empty"), ("trunc.laz", 
     case(f"calibrate-{cat}", cat, "calibrate", "s1.laz", bad, *T, "--out", "c.json")
 case("calibrate-control-missing", "missing", *CALIB, "--control", "nope.csv", "--out", "c.json")
 case("calibrate-gpstime-nan", "nan", "calibrate", "s1.laz", "nan_t.laz", *T, "--out", "c.json")
+case("calibrate-control-empty", "empty", *CALIB, "--control", "empty.json", "--out", "c.json")
+case("calibrate-control-text", "text", *CALIB, "--control", "text.laz", "--out", "c.json")
+case("calibrate-control-binary", "text", *CALIB, "--control", "s1.laz", "--out", "c.json")
+case("calibrate-control-nan", "nan", *CALIB, "--control", "control_nan.csv", "--out", "c.json")
 case("calibrate-option-nan", "nan", *CALIB, "--out", "c.json", "--option", "max_distance=nan")
 case("calibrate-gnss-nan", "nan", *CALIB, "--out", "c.json", "--gnss-sigma", "nan,0.03")
 case("calibrate-tau-nan", "nan", *CALIB, "--out", "c.json", "--gnss-tau", "nan")
@@ -117,6 +125,8 @@ for bad, cat in (("nope.laz", "missing"), ("empty.laz", "empty"), ("trunc.laz", 
     case(f"quality-{cat}", cat, "quality", "s1.laz", bad, "--out", "q.json")
 case("quality-control-missing", "missing", *QUAL, "--control", "nope.csv", "--out", "q.json")
 case("quality-gpstime-nan", "nan", "quality", "s1.laz", "nan_t.laz", *T, *CAL, "--out", "q.json")
+case("quality-control-text", "text", *QUAL, "--control", "text.laz", "--out", "q.json")
+case("quality-control-nan", "nan", *QUAL, "--control", "control_nan.csv", "--out", "q.json")
 case("quality-maxdist-nan", "nan", *QUAL, "--out", "q.json", "--max-distance", "nan")
 case("quality-line-nan", "nan", *QUAL, "--out", "q.json", "--profiles", "pdir", "--profile-line", "nan", "0", "1", "1")
 case("quality-overlap-range", "range", *QUAL, "--out", "q.json", "--min-overlap", "2")
@@ -338,6 +348,15 @@ def work(small_mission):
     shutil.copy(mission / "trajectory_sbet.out", d / "traj.out")
     shutil.copy(mission / "control.csv", d / "control.csv")
     os.link(d / "s1.laz", d / "hl.laz")
+    (d / "traj_empty.out").write_bytes(b"")
+    (d / "traj_trunc.out").write_bytes((d / "traj.out").read_bytes()[:1000])
+    rows = (mission / "trajectory.csv").read_text().splitlines()
+    for i in range(1, len(rows), 50):                   # every 50th position NaN
+        f = rows[i].split(",")
+        f[1] = "nan"
+        rows[i] = ",".join(f)
+    (d / "traj_nan.csv").write_text("\n".join(rows) + "\n")
+    (d / "control_nan.csv").write_text("id,x,y,z\nA,nan,nan,50.0\nB,,,49.0\n")
     (d / "empty.laz").write_bytes(b"")
     (d / "trunc.laz").write_bytes((d / "s1.laz").read_bytes()[:3000])
     (d / "text.laz").write_text("X,Y,Z\n1,2,3\n")

@@ -124,7 +124,7 @@ def run_calibrate(args) -> int:
     if control is not None:
         dropped = dropped_control(control, strips)
         n_drop = dropped["control_nan"] + dropped["control_outside"]
-        if n_drop == dropped["control_total"] and len(strips) < 2:
+        if n_drop == dropped["control_total"]:
             raise InputError(f"none of the {n_drop} control points of {args.control} can be used (no finite "
                              "x, y, z or outside the strips); check the file and its CRS")
     prog = None if args.no_progress else progress_bar("calibrate")

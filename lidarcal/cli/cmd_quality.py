@@ -93,16 +93,21 @@ def cmd_quality(args) -> int:
     if args.profile_line:
         line = (args.profile_line[:2], args.profile_line[2:])
     bar = progress_bar("quality", enabled=not getattr(args, "no_progress", False))
+    dropped = {}
+    if args.control:   # before any work: counted, and refused when none can be used
+        from ..io.control import read_control
+
+        dropped = dropped_control(read_control(args.control), strips)
+        if dropped["control_nan"] + dropped["control_outside"] == dropped["control_total"]:
+            raise InputError(f"none of the {dropped['control_total']} check points of {args.control} can be used "
+                             "(no finite x, y, z or outside the strips); check the file and its CRS")
     res = assess_quality(strips, traj, control=args.control, calibration=args.calibration, pairs=args.pairs,
                          corrected=read_strips(args.corrected) if args.corrected else None,
                          progress=bar, min_overlap=args.min_overlap,
                          profile=bool(args.profiles or args.report), profile_line=line,
                          profile_width=args.profile_width, n_profiles=max(1, args.n_profiles),
                          icpatch={"max_distance": args.max_distance, "max_points": args.max_points})
-    if args.control:
-        from ..io.control import read_control
-
-        dropped = dropped_control(read_control(args.control), strips)
+    if dropped:
         if dropped.get("message"):
             res.warnings.append(dropped["message"])
         if res.control_before is not None:
