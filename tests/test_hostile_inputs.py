@@ -255,6 +255,7 @@ case("simulate-workers-0", "range", "simulate", "--out", "sim", "--workers", "0"
 case("simulate-out-file", "folder", "simulate", "--out", "afile")
 case("simulate-out-under-file", "folder", "simulate", "--out", "afile/sim")
 case("simulate-out-biases", "out_is_input", "simulate", "--out", "bias.json", "--biases", "bias.json")
+case("simulate-out-project", "out_is_input", "simulate", "--out", ".")
 case("simulate-unwritable", "unwritable", "simulate", "--out", "ro/sim")
 # -- pipeline --------------------------------------------------------------------------------
 case("pipeline-missing", "missing", "pipeline", "run", "nope.json")

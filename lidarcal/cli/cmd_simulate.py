@@ -46,6 +46,13 @@ def _run(args) -> int:
     if args.biases and not args.biases.strip().startswith("{") and args.biases.strip().lower() != "zero":
         biases_file = args.biases
     run_files(inputs=[("--biases", biases_file)], folders=[("--out", args.out)])
+    from pathlib import Path
+
+    out = Path(args.out)
+    if out.is_dir() and any(out.iterdir()) and not (out / "mission.json").is_file():
+        # strip1.laz, trajectory_sbet.out, control.csv of a real project must not be replaced
+        raise InputError(f"--out {out} holds files and is not a simulated mission (no mission.json); choose "
+                         "a new or empty folder")
     from ..simulate.run import resolve_biases
 
     resolve_biases(args.biases)   # NaN/unknown biases refused before the folder is created
