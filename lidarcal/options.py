@@ -147,6 +147,8 @@ RULES = {
     # classification
     "reject_probability": Rule(0.0, 1.0, lo_open=True, hi_open=True, what="a probability"),
     "prior": _pos(),
+    # any a-priori standard deviation (tpu --uncertainty entries, NGA.SIG.0004 Appendix A)
+    "sigma": _nonneg(what="a standard deviation"),
     # GNSS/INS error model of the CLI (docs/calibration.md)
     "gnss_tau_s": _pos("s"),
     "ins_tau_s": _pos("s"),

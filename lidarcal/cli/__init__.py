@@ -28,9 +28,8 @@ class OneLineParser(argparse.ArgumentParser):
     """An argument parser whose errors are one line ``lidarcal: error: ...`` (exit 2)."""
 
     def error(self, message):  # noqa: D401 - argparse API
-        hint = f" (see `{self.prog} --help`)"
-        raise _UsageError(f"{self.prog.split(' ', 1)[-1] if ' ' in self.prog else 'lidarcal'}: "
-                          f"{message}{hint}")
+        where = f"{self.prog.split(' ', 1)[1]}: " if " " in self.prog else ""
+        raise _UsageError(f"{where}{message} (see `{self.prog} --help`)")
 
 
 class _UsageError(Exception):
@@ -108,6 +107,10 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print("lidarcal: interrupted; nothing half-written was left", file=sys.stderr)
         return 130
+    except ImportError as exc:
+        name = getattr(exc, "name", None) or str(exc)
+        return _error(f"a package this command needs is missing ({name}); install it (pip install "
+                      f"lidarcal's dependencies, see the README) and run again", verbose)
     except MemoryError:
         return _error("out of memory; process fewer or smaller files at a time", verbose)
     except OSError as exc:

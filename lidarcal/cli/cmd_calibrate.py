@@ -8,8 +8,8 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
-from .common import (add_trajectory, check_crs, check_numbers, check_times, dropped_control, load_trajectory_for, progress_bar,
-                     run_files)
+from .common import (add_trajectory, check_crs, check_numbers, check_times, dropped_control, load_trajectory_for,
+                     progress_bar, run_files)
 
 log = logging.getLogger(__name__)
 
@@ -171,9 +171,8 @@ def run_calibrate(args) -> int:
 
 def run_apply(args) -> int:
     from ..calibration import CalibrationResult, apply_calibration
-    from ..io.las import read_las, write_las
-
     from ..csm.precomputed import SIDECAR_SUFFIX
+    from ..io.las import read_las, write_las
 
     rf = run_files(args, inputs=[("input", args.input), ("--calibration", args.calibration)],
                    outputs=[("output", args.output)]

@@ -25,10 +25,8 @@ def register(subparsers):
 
 
 def run(args) -> int:
-    from ..csm.tpu import tpu_file
-
     from ..csm.precomputed import SIDECAR_SUFFIX
-    from ..csm.tpu import load_uncertainty
+    from ..csm.tpu import load_uncertainty, tpu_file
     from ..errors import InputError
     from ..options import check
 
@@ -40,7 +38,7 @@ def run(args) -> int:
     check_numbers(args, "set_step")
     unc = load_uncertainty(args.uncertainty)
     for k, v in unc.items():
-        check(f"uncertainty {k}", v, "vertical_sigma_m")   # finite, >= 0
+        check(f"uncertainty {k}", v, "sigma")   # finite, >= 0
     if not any(float(v) > 0 for v in unc.values()):
         raise InputError(f"{args.uncertainty} gives no non-zero uncertainty (every TPU would be 0); give "
                          "the sensor's a-priori sigmas (docs/inputs-outputs.md)")

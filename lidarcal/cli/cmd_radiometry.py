@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
-from .common import add_trajectory, check_crs, check_numbers, load_trajectory_for, progress_bar, run_files
+from .common import add_trajectory, check_crs, check_numbers, load_trajectory_for, progress_bar, reading, run_files
 
 log = logging.getLogger(__name__)
 
@@ -245,10 +245,12 @@ def cmd_classify(args) -> int:
     check_numbers(args, "reject")
     priors = _pairs(args.priors, float)
     names = _pairs(args.names, str)
-    stack, grid = read_stack(args.rasters)
+    with reading("raster", args.rasters):
+        stack, grid = read_stack(args.rasters)
     tpath = Path(args.training)
     if tpath.suffix.lower() in (".tif", ".tiff", ".img", ".vrt"):
-        labels, g = read_geotiff(tpath)
+        with reading("training raster", tpath):
+            labels, g = read_geotiff(tpath)
         if not g.same_grid(grid):
             raise InputError(f"training raster {tpath} is not on the grid of {args.rasters[0]}; make them alike")
     else:
@@ -276,7 +278,8 @@ def cmd_accuracy(args) -> int:
     rf = run_files(inputs=[("classes", args.classes), ("--check", args.check)],
                    outputs=[("--json", args.json)])
     names = _pairs(args.names, str) or {}
-    arr, grid = read_geotiff(args.classes)
+    with reading("class raster", args.classes):
+        arr, grid = read_geotiff(args.classes)
     xy, ref, wkt = points_from_vector(args.check, args.field)
     got = sample_raster(arr, grid, to_grid_crs(xy, wkt, grid))
     got = np.where(np.isfinite(got), got, 0)

@@ -119,7 +119,7 @@ def dropped_control(control, strips, warn: bool = True) -> dict:
     outside = np.zeros(len(xyz), bool)
     ok = ~bad
     if ok.any():
-        thin = np.vstack([s.xyz[:: max(1, s.n // 50_000), :2] for s in strips])
+        thin = np.vstack([s.xyz[:: max(1, s.n // 200_000), :2] for s in strips])
         d, _ = cKDTree(thin).query(xyz[ok, :2], k=1)
         outside[np.flatnonzero(ok)[d > 5.0]] = True
     ids = np.asarray(control.ids).astype(str)
@@ -151,3 +151,23 @@ def check_times(strips) -> None:
         if bad:
             raise InputError(f"{s.path or s.name or 'a strip'}: {bad} of {s.n} GPS times are not finite (NaN or "
                              "inf); repair the point times or drop those points first")
+
+
+class reading:
+    """``with reading("raster", paths):`` turns a GDAL ``RuntimeError`` while reading into one
+    :class:`InputError` naming the files (a truncated or corrupt GeoTIFF)."""
+
+    def __init__(self, what: str, paths):
+        self.what = what
+        self.paths = [str(p) for p in ([paths] if isinstance(paths, (str, bytes)) else paths)]
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, kind, exc, tb):
+        if kind is not None and issubclass(kind, RuntimeError):
+            from ..errors import InputError
+
+            raise InputError(f"{self.what} {', '.join(self.paths)} could not be read ({str(exc).strip()}); check "
+                             "that the file is complete and really a GeoTIFF") from None
+        return False
