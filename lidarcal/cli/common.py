@@ -159,7 +159,7 @@ class reading:
 
     def __init__(self, what: str, paths):
         self.what = what
-        self.paths = [str(p) for p in ([paths] if isinstance(paths, (str, bytes)) else paths)]
+        self.paths = [str(p) for p in (paths if isinstance(paths, (list, tuple)) else [paths])]
 
     def __enter__(self):
         return self
