@@ -484,6 +484,8 @@ def check_outcome(rc, err: str, before: dict, after: dict, cid: str):
     assert "Traceback" not in err, f"{cid}: traceback\n{err}"
     errors = [ln for ln in lines if ln.startswith("lidarcal: error: ")]
     assert len(errors) == 1 and lines[-1] == errors[0], f"{cid}: not one error line: {lines!r}"
+    # anything before it is a logged warning (e.g. dropped records), never a usage block
+    assert all(ln.startswith("WARNING ") for ln in lines[:-1]), f"{cid}: extra lines {lines[:-1]!r}"
     # a deliberate message, not the last-resort line for an exception nobody foresaw
     assert "an unexpected input" not in errors[0], f"{cid}: {errors[0]}"
     new = sorted(set(after) - set(before))
