@@ -243,6 +243,23 @@ case("tpu-sidecar-unc", "out_is_input", "tpu", "s1.laz", "u.laz", *T, "-u", "u.l
 case("tpu-out-folder", "folder", "tpu", "s1.laz", "adir", *T, "-u", "unc.json")
 case("tpu-out-under-file", "folder", "tpu", "s1.laz", "afile/o.laz", *T, "-u", "unc.json")
 case("tpu-unwritable", "unwritable", "tpu", "s1.laz", "ro/o.laz", *T, "-u", "unc.json")
+# -- trajectory (rebuild from multiple returns) ----------------------------------------------
+for bad, cat in (("nope.laz", "missing"), ("empty.laz", "empty"), ("trunc.laz", "truncated"),
+                 ("text.laz", "text"), ("zero.laz", "zero"), ("adir", "folder")):
+    case(f"trajectory-{cat}", cat, "trajectory", bad, "--out", "rt.csv")
+TRJ = ["trajectory", "s1.laz", "--out", "rt.csv"]
+case("trajectory-rate-nan", "nan", *TRJ, "--rate", "nan")
+case("trajectory-knots-0", "range", *TRJ, "--knot-spacing", "0")
+case("trajectory-gap-neg", "range", *TRJ, "--gap", "-1")
+case("trajectory-min-pulses", "range", *TRJ, "--min-pulses", "0")
+case("trajectory-crs", "range", *TRJ, "--crs", "EPSG:99999")
+case("trajectory-compare-missing", "missing", *TRJ, "--compare", "nope.out")
+case("trajectory-out-input", "out_is_input", "trajectory", "s1.laz", "--out", "s1.laz")
+case("trajectory-out-compare", "out_is_input", "trajectory", "s1.laz", "--out", "traj.out", "--compare", "traj.out")
+case("trajectory-out-folder", "folder", "trajectory", "s1.laz", "--out", "adir")
+case("trajectory-out-nodir", "folder", "trajectory", "s1.laz", "--out", "nodir/rt.csv")
+case("trajectory-unwritable", "unwritable", "trajectory", "s1.laz", "--out", "ro/rt.csv")
+case("trajectory-duplicate", "duplicate", "trajectory", "s1.laz", "s1.laz", "--out", "rt.csv")
 # -- simulate --------------------------------------------------------------------------------
 case("simulate-biases-missing", "missing", "simulate", "--out", "sim", "--biases", "nope.json")
 case("simulate-biases-text", "text", "simulate", "--out", "sim", "--biases", "text.laz")

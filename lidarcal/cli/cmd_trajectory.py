@@ -43,11 +43,19 @@ def run_trajectory(args) -> int:
     from ..errors import InputError
     from ..io.las import read_strips
     from ..trajectory_rebuild import rebuild_trajectory
-    from .common import progress_bar
+    from .common import check_crs, check_numbers, progress_bar, run_files
 
-    out = Path(args.out).resolve()
-    if out in {Path(s).resolve() for s in args.strips}:
-        raise InputError(f"{args.out} is an input strip; choose another output path")
+    rf = run_files(lists=[("strip", args.strips)],
+                   inputs=[("--compare", args.compare)] if args.compare else [],
+                   outputs=[("--out", args.out)])
+    check_crs(args)
+    for k in ("knot_spacing", "rate", "min_separation", "gap", "accel_psd"):
+        v = getattr(args, k)
+        if v is not None and not (v > 0 and v < float("inf")):
+            raise InputError(f"--{k.replace('_', '-')} must be a positive finite number, got {v}")
+    if args.min_pulses is not None and args.min_pulses < 3:
+        raise InputError(f"--min-pulses must be at least 3, got {args.min_pulses}")
+    check_numbers(args)
     strips = read_strips(args.strips)
     if args.crs:
         import pyproj
@@ -60,9 +68,6 @@ def run_trajectory(args) -> int:
             if v is not None}
     if args.no_attitude:
         opts["attitude"] = False
-    for k in ("knot_spacing", "rate", "min_separation", "gap", "accel_psd"):
-        if k in opts and not opts[k] > 0:
-            raise InputError(f"--{k.replace('_', '-')} must be positive, got {opts[k]}")
     ref = None
     if args.compare:                     # read first: a bad --compare file leaves no output
         from ..trajectory import read_trajectory
@@ -70,7 +75,8 @@ def run_trajectory(args) -> int:
         ref = read_trajectory(args.compare, crs=args.crs or strips[0].crs, time_system=strips[0].time_system)
     prog = None if args.no_progress else progress_bar("trajectory")
     res = rebuild_trajectory(strips, progress=prog, **opts)
-    res.save(args.out)
+    with rf.transaction():
+        res.save(args.out)
     print(f"{'line':28s} {'pulses':>8s} {'multi':>7s} {'used':>7s} {'miss rms':>9s} {'sigma3d':>8s}")
     for ln in res.lines:
         print(f"{ln['name'][:28]:28s} {ln['pulses']:8d} {ln['multiple_return_pulses']:7d} {ln['pulses_used']:7d} "
