@@ -3,7 +3,7 @@
 The engine. It implements Habib, Kersting, Shaker & Yan (2011), *LiDAR system calibration and
 radiometric correction* ("Habib Eq. N") and NGA.SIG.0004 v1.1, the LIDAR sensor model for
 precise geopositioning ("NGA Eq. N"), with the sign and frame conventions of
-``shared/spec/conventions.md``. It never imports QGIS or PDAL: the adapters in
+``docs/conventions.md``. It never imports QGIS or PDAL: the adapters in
 ``pdal_filters/``, ``qgis_plugin/`` and :mod:`lidarcal.cli` call it.
 """
 import os as _os

@@ -1,4 +1,4 @@
-"""Classification accuracy from check points (Habib Tables 6-7, conventions Section 6).
+"""Classification accuracy from check points (Habib Tables 6-7, docs/conventions.md Section 6).
 
 Confusion matrix rows are the classification, columns the reference. With ``p_ij = n_ij / n``:
 
@@ -120,7 +120,7 @@ def _num(v):
 
 def accuracy_report(cm, labels: Optional[Sequence[int]] = None,
                     names: Optional[Sequence[str]] = None) -> AccuracyReport:
-    """Overall accuracy, overall kappa, conditional kappa, producer's/user's accuracy (conventions §6)."""
+    """Overall accuracy, overall kappa, conditional kappa, producer's/user's accuracy (docs/conventions.md Section 6)."""
     cm = np.asarray(cm, dtype=float)
     if cm.ndim != 2 or cm.shape[0] != cm.shape[1] or cm.shape[0] == 0:
         raise InputError(f"confusion matrix must be square and non-empty, got shape {cm.shape}")

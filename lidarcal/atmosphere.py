@@ -1,4 +1,4 @@
-"""Atmospheric extinction and two-way transmission of a laser pulse (conventions Section 5).
+"""Atmospheric extinction and two-way transmission of a laser pulse (docs/conventions.md Section 5).
 
 ``eta_atm(R) = exp(-2 a R)`` for a two-way path of range ``R`` (Habib Eq. 35-36), with the
 extinction coefficient ``a`` from the meteorological visibility by the Kruse/Kim relation

@@ -1,6 +1,6 @@
 """The quasi-rigorous bias model: Habib Eq. 8 design blocks and Eq. 13 reconstruction.
 
-Written out in ``conventions.md`` Section 2. Unknowns, in this order::
+Written out in ``docs/conventions.md`` Section 2. Unknowns, in this order::
 
     dX, dY, dZ      lever-arm biases (m) in the laser frame (lateral-right, along-track, up)
     dw, dphi, dk    boresight pitch, roll, heading biases (rad)
@@ -36,7 +36,7 @@ def _geometry_arrays(geom_or_x, z=None, k=None, beta=None):
 
 
 def design_matrix(x, z, k, beta, S: float = 1.0) -> np.ndarray:
-    """Habib Eq. 8 (conventions Section 2): the (N, 3, 8) blocks ``A(x, z, k, beta)``.
+    """Habib Eq. 8 (docs/conventions.md Section 2): the (N, 3, 8) blocks ``A(x, z, k, beta)``.
 
     ``A[i] @ delta`` is the ground displacement of point ``i`` caused by the biases ``delta``.
     """
@@ -94,7 +94,7 @@ def correction(geom, delta, S: float = 1.0) -> np.ndarray:
 
 
 def reconstruct(xyz, geom, delta, S: float = 1.0) -> np.ndarray:
-    """Habib Eq. 13 (conventions Section 2): ``X_corrected = X_biased - A(x, z, k, beta) @ delta``."""
+    """Habib Eq. 13 (docs/conventions.md Section 2): ``X_corrected = X_biased - A(x, z, k, beta) @ delta``."""
     return np.asarray(xyz, float) - correction(geom, delta, S=S)
 
 

@@ -1,7 +1,7 @@
 """Quasi-rigorous LiDAR system calibration (Habib Section 2, steps 1-7) and reconstruction (Eq. 13).
 
-``calibrate`` ties together :mod:`lidarcal.trajectory` (x, z, k, beta per point, conventions
-Section 1), :mod:`lidarcal.correspondence` (point-to-TIN-patch pairs, Habib Section 2.3.1),
+``calibrate`` ties together :mod:`lidarcal.trajectory` (x, z, k, beta per point,
+docs/conventions.md Section 1), :mod:`lidarcal.correspondence` (point-to-TIN-patch pairs, Habib Section 2.3.1),
 :mod:`lidarcal.biasmodel` (Habib Eq. 8 design blocks) and :mod:`lidarcal.adjustment` (the
 modified least squares of Habib Eq. 25, 26, 28):
 
@@ -98,7 +98,7 @@ DEFAULTS = {
 class CalibrationResult:
     """The outcome of :func:`calibrate`; ``save``/``load`` as ``calibration.json``.
 
-    ``delta`` (8,) in conventions Section 2 order and units; ``covariance`` (8, 8) honest
+    ``delta`` (8,) in docs/conventions.md Section 2 order and units; ``covariance`` (8, 8) honest
     (cluster-robust, zeros for fixed parameters); ``covariance_formal`` = sigma0^2 N^-1;
     ``status`` name -> 'estimated' | 'fixed'; ``reasons`` name -> why fixed.
     """
@@ -277,7 +277,7 @@ def apply_calibration(strip, trajectory, result: CalibrationResult, dt: Optional
     (and the per-point :class:`lidarcal.trajectory.Geometry` when ``return_geometry``).
 
     ``correction = A(x, z, k, beta) @ delta_hat`` with x, z, k, beta from the trajectory
-    (conventions Section 1, :func:`fast_geometry`); ``xyz_corrected = xyz - correction``.
+    (docs/conventions.md Section 1, :func:`fast_geometry`); ``xyz_corrected = xyz - correction``.
     The points are processed in chunks of ``chunk`` on ``workers`` threads (numpy releases the
     GIL; the result does not depend on either).
 
@@ -734,7 +734,7 @@ def calibrate(strips, trajectory, control=None, pairs="auto", params=None, progr
             f"{a + 1}-{b + 1}: {100 * f:.1f}%" for a, b, f in skipped) + "); the calibration needs "
             "overlapping flight lines: check that the strips belong to the same block")
 
-    # --- the points used, and their geometry (conventions Section 1) ---------------------------
+    # --- the points used, and their geometry (docs/conventions.md Section 1) ---------
     t_pairs = time.perf_counter() - t_start
     tick(progress, 0.02, "geometry")
     used = [[] for _ in range(n)]

@@ -21,7 +21,7 @@ Decisions where the paper is silent (recorded here and in docs/calibration.md):
   noise of three points (several degrees at 1 m spacing and 5 cm noise); on flat ground those
   random tilts would make the planimetric biases look determinable when they are not, and
   they attenuate every estimate (errors in variables). ``normal='triangle'`` gives the plain
-  conventions-Section-3 triangle normal and triangle vertex.
+  docs/conventions.md Section 3 triangle normal and triangle vertex.
 - A normal whose tilt is not significant (below ``tilt_snr`` times its own standard error
   ``roughness / sqrt(k * lambda_mid)``) is snapped to vertical: flat patches then carry
   vertical information only, and flat terrain yields exactly zero planimetric information,

@@ -619,7 +619,7 @@ def profile_figure(strips_before, strips_after=None, start_xy=None, end_xy=None,
 
 
 def _flight_heading(strip) -> float:
-    """Grid heading (conventions Section 1: ``k = atan2(-dX, dY)``) of a strip from XY against time."""
+    """Grid heading (docs/conventions.md Section 1: ``k = atan2(-dX, dY)``) of a strip from XY against time."""
     t = getattr(strip, "gps_time", None)
     if t is None or len(t) < 2:
         return float("nan")

@@ -1,5 +1,5 @@
 """Trajectories: reading (Applanix SBET, delimited text), interpolation, and the per-point
-quasi-rigorous geometry of Habib Section 2.1 (conventions Section 1).
+quasi-rigorous geometry of Habib Section 2.1 (docs/conventions.md Section 1).
 
 Decisions where the spec is silent:
 - Positions are held in the point cloud's projected CRS, heights as given (SBET heights are
@@ -252,7 +252,7 @@ def _ts_name(ts: str) -> str:
 # --- per-point geometry ------------------------------------------------------------------
 @dataclass
 class Geometry:
-    """Per-point quasi-rigorous quantities (conventions Section 1).
+    """Per-point quasi-rigorous quantities (docs/conventions.md Section 1).
 
     ``x`` lateral offset along u = (cos k, sin k) (right of flight), ``z`` = Z(point) - Z(firing
     point) (negative), ``k`` heading counter-clockwise from grid Y, ``beta = atan(x / z)``,
@@ -291,7 +291,7 @@ class Geometry:
 
 def point_geometry(xyz, t, trajectory: Trajectory, dt: float = 0.5, check: bool = True,
                    time_system: Optional[str] = None) -> Geometry:
-    """x, z, k, beta (and range, firing point) for every point (Habib Section 2.1, conventions §1).
+    """x, z, k, beta (and range, firing point) for every point (Habib Section 2.1, docs/conventions.md Section 1).
 
     ``check`` verifies first that the trajectory covers the point times (and time systems
     agree when ``time_system`` is given).

@@ -1,5 +1,5 @@
 """PDAL filters.python stage ``intensity``: range, incidence and atmosphere normalisation of
-the intensity (Habib Eq. 35-36, conventions Section 5).
+the intensity (Habib Eq. 35-36, docs/conventions.md Section 5).
 
 All the work is :func:`lidarcal.radiometry.correct_strip` (which calls
 :func:`lidarcal.radiometry.correct_intensity`), strip by strip (``PointSourceId``), as

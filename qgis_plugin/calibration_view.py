@@ -3,7 +3,7 @@
 Decision: the dialog reads the saved calibration JSON (the engine's ``CalibrationResult.save``)
 rather than a live object, so the table shows exactly what was written: its ``parameters``
 block (name -> value, sigma, status; radians and metres). Angles are shown in arc-seconds and
-lengths in metres (conventions §7). A flat layout ('values'/'delta', 'sigmas', 'status') is
+lengths in metres (docs/conventions.md Section 7). A flat layout ('values'/'delta', 'sigmas', 'status') is
 accepted too.
 """
 import json

@@ -17,7 +17,7 @@ def _rot(axis, a):
 
 def _rigorous(p, r, beta, k):
     """Ground offset from the firing point: lever arm + boresight-rotated, range/scale-biased beam
-    in the local laser frame (u lateral-right, d along-track, up), mapped to ground (conventions §1)."""
+    in the local laser frame (u lateral-right, d along-track, up), mapped to ground (docs/conventions.md Section 1)."""
     dX, dY, dZ, dw, dphi, dk, dr, dS = p
     beam = (r + dr) * np.array([-np.sin((1 + dS) * beta), 0.0, -np.cos((1 + dS) * beta)])
     local = np.array([dX, dY, dZ]) + _rot(2, dk) @ _rot(1, dphi) @ _rot(0, dw) @ beam

@@ -1,4 +1,4 @@
-"""Maximum-likelihood classification and accuracy figures (Habib Tables 6-7, conventions §6)."""
+"""Maximum-likelihood classification and accuracy figures (Habib Tables 6-7, docs/conventions.md Section 6)."""
 from __future__ import annotations
 
 import json

@@ -1,4 +1,4 @@
-"""Radiometric correction (Habib Section 3, Eq. 35-36; conventions Section 5) and its evaluation."""
+"""Radiometric correction (Habib Section 3, Eq. 35-36; docs/conventions.md Section 5) and its evaluation."""
 from __future__ import annotations
 
 import json

@@ -1,5 +1,5 @@
 """The mission simulator against known answers: the conventions' bias model (Habib Eq. 8),
-the radar equation on flat ground (conventions Section 5), NGA Eq. 3 of the sensor package,
+the radar equation on flat ground (docs/conventions.md Section 5), NGA Eq. 3 of the sensor package,
 analytic scene geometry (finite differences), preset facts of Habib Section 4."""
 from __future__ import annotations
 

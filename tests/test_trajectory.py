@@ -1,4 +1,4 @@
-"""Trajectory readers, interpolation, time checks and the quasi-rigorous geometry (conventions §1)."""
+"""Trajectory readers, interpolation, time checks and the quasi-rigorous geometry (docs/conventions.md Section 1)."""
 import numpy as np
 import pyproj
 import pytest
@@ -24,7 +24,7 @@ def test_titan_scan_angle_recovered(real_data):
     tr = read_trajectory(real_data / "ncalm-titan/112-trajectory.txt", crs=s.crs)
     assert tr.roll is None and tr.pitch is not None and tr.heading is not None
     g = strip_geometry(s, tr)
-    # Habib's beta is positive to the left of the flight (conventions §1), LAS scan angles to the right
+    # Habib's beta is positive to the left of the flight (docs/conventions.md Section 1), LAS scan angles to the right
     r = np.corrcoef(np.degrees(g.beta), -s.scan_angle_deg)[0, 1]
     assert r >= 0.99
     assert 540 < g.range.min() and g.range.max() < 620

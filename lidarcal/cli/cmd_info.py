@@ -18,7 +18,7 @@ def register(sub) -> None:
     p.set_defaults(func=_info)
 
     g = sub.add_parser("geometry", help="write per-point x, z, k, beta, range (Habib Section 2.1) as extra dimensions",
-                       description="Compute the quasi-rigorous per-point quantities of conventions Section 1 from "
+                       description="Compute the quasi-rigorous per-point quantities of docs/conventions.md Section 1 from "
                                    "the points and the trajectory, and write a copy of the file with them added.")
     g.add_argument("input", help="input LAS/LAZ")
     g.add_argument("output", help="output LAS/LAZ (never the input)")

@@ -32,7 +32,7 @@ def _pairs(text, cast):
 def register(sub) -> None:
     p = sub.add_parser("intensity", help="range/incidence/atmosphere correction of intensity (Habib Section 3)",
                        description="Correct LiDAR intensity for range, incidence angle and atmosphere "
-                                   "(conventions Section 5). Writes Intensity (uint16, rescaled) and the extra "
+                                   "(docs/conventions.md Section 5). Writes Intensity (uint16, rescaled) and the extra "
                                    "dimensions intensity_corrected, intensity_original, incidence_angle, "
                                    "range_m, radiometric_flags.")
     p.add_argument("input", help="input LAS/LAZ (with GPS time)")

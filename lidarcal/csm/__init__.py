@@ -8,7 +8,8 @@ NGA 6.2), the calibration tie-in (:mod:`lidarcal.csm.caltie`), the frame-scanner
 (:class:`FrameSensorModel`, NGA Eq. 14-56) and CE/LE (:mod:`lidarcal.csm.accuracy`, NGA 6.3).
 """
 from lidarcal.csm.pointcloud import PARAM_NAMES, Navigation, PointCloudModel, propagate, to_ecef
-from lidarcal.csm.tpu import UNCERTAINTY_KEYS, covariance_matrices, load_uncertainty, point_tpu, tpu_file
+from lidarcal.csm.uncertainty import UNCERTAINTY_KEYS, load_uncertainty
+from lidarcal.csm.tpu import covariance_matrices, point_tpu, tpu_file
 from lidarcal.csm.propagation import OnDemandMetadata, ground_covariance, relative_covariance
 from lidarcal.csm.precomputed import CovarianceSets, get_precomputed_covariance, read_sets, write_with_sets
 from lidarcal.csm.block import BlockResult, TieObservations, block_adjust

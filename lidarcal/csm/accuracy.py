@@ -217,9 +217,10 @@ def _out(a):
     return float(a) if a.ndim == 0 else a
 
 
-def relative_covariance(joint_cov, i, j):
-    """3x3 covariance of ``P_i - P_j`` from a joint (3N, 3N) covariance (NGA 6.3.2 relative
-    accuracy): ``C_ii + C_jj - C_ij - C_ji``; feed it to :func:`ce` / :func:`le`."""
+def relative_covariance(joint_cov, i=0, j=1):
+    """3x3 covariance of ``P_i - P_j`` from a joint (3N, 3N) covariance (NGA Eq. A-15 / B-5,
+    NGA 6.3.2 relative accuracy): ``C_ii + C_jj - C_ij - C_ji``, symmetrised; feed it to
+    :func:`ce` / :func:`le`. The one implementation (the propagation and the covariance sets use it)."""
     C = np.asarray(joint_cov, dtype=float)
     if C.ndim != 2 or C.shape[0] != C.shape[1] or C.shape[0] % 3:
         raise InputError(f"joint covariance must be (3N, 3N), got shape {C.shape}")
@@ -228,7 +229,8 @@ def relative_covariance(joint_cov, i, j):
     if not (0 <= i < n and 0 <= j < n):
         raise InputError(f"point indices {i}, {j} out of range 0..{n - 1}")
     a, b = slice(3 * i, 3 * i + 3), slice(3 * j, 3 * j + 3)
-    return C[a, a] + C[b, b] - C[a, b] - C[b, a]
+    rel = C[a, a] + C[b, b] - C[a, b] - C[b, a]
+    return 0.5 * (rel + rel.T)
 
 
 def empirical_ce(errors, p=0.9):

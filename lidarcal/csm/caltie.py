@@ -1,7 +1,7 @@
 """Calibration tie-in: the covariance of a calibrated (corrected) point cloud.
 
 The corrected coordinates are ``X_corr = X_biased - A(x, z, k, beta) delta`` (Habib Eq. 13,
-conventions §2) with ``A`` the 3x8 design block of Habib Eq. 8
+docs/conventions.md Section 2) with ``A`` the 3x8 design block of Habib Eq. 8
 (:func:`lidarcal.biasmodel.design_matrix`). A calibration's parameter covariance
 ``C_delta`` (8x8, order dX, dY, dZ, dw, dphi, dk, dr, dS; Habib Eq. 26) therefore gives each
 corrected point the covariance ``A C_delta A^T`` (NGA Eq. A-3 with the calibration as the

@@ -8,7 +8,7 @@ Image side (NGA Section 4.2.1-4.2.2)::
     (x', y') = (xb, yb) + lens + refraction corrections                                     (Eq. 18-39)
 
 Ground side: the collinearity condition (NGA Eq. 46-47, 53-54) with ``M = M_kappa M_phi
-M_omega`` (NGA Eq. 48-49; conventions Section 4) mapping ground components to sensor
+M_omega`` (NGA Eq. 48-49; docs/conventions.md Section 4) mapping ground components to sensor
 components::
 
     u = M (P - L),   x' = -f u_1 / u_3,   y' = -f u_2 / u_3

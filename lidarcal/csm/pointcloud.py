@@ -41,6 +41,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from lidarcal.errors import InputError
+from lidarcal.sensor.rotations import euler_zyx
 
 log = logging.getLogger(__name__)
 
@@ -55,26 +56,9 @@ _NED2ENU = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
 
 # --------------------------------------------------------------------------- rotations
 def rot_xyz(omega, phi, kappa):
-    """Rz(kappa) Ry(phi) Rx(omega), broadcast over arrays -> (..., 3, 3).
-
-    Active rotation of platform vectors by roll ``omega`` (about x), pitch ``phi`` (about y)
-    and yaw ``kappa`` (about z): the aerospace sequence, NGA Eq. 49 ordering M_k M_phi M_w.
-    """
-    omega, phi, kappa = np.broadcast_arrays(*(np.asarray(a, float) for a in (omega, phi, kappa)))
-    cr, sr = np.cos(omega), np.sin(omega)
-    cp, sp = np.cos(phi), np.sin(phi)
-    ch, sh = np.cos(kappa), np.sin(kappa)
-    R = np.empty(omega.shape + (3, 3))
-    R[..., 0, 0] = ch * cp
-    R[..., 0, 1] = ch * sp * sr - sh * cr
-    R[..., 0, 2] = ch * sp * cr + sh * sr
-    R[..., 1, 0] = sh * cp
-    R[..., 1, 1] = sh * sp * sr + ch * cr
-    R[..., 1, 2] = sh * sp * cr - ch * sr
-    R[..., 2, 0] = -sp
-    R[..., 2, 1] = cp * sr
-    R[..., 2, 2] = cp * cr
-    return R
+    """Rz(kappa) Ry(phi) Rx(omega) -> (..., 3, 3): :func:`lidarcal.sensor.rotations.euler_zyx`
+    with roll ``omega``, pitch ``phi``, yaw ``kappa`` (docs/conventions.md Section 4)."""
+    return euler_zyx(omega, phi, kappa)
 
 
 def rot_xyz_derivatives(omega, phi, kappa):
@@ -100,7 +84,7 @@ def rot_xyz_derivatives(omega, phi, kappa):
 def platform_to_ground(roll, pitch, heading):
     """Platform (x fwd, y right, z down) to local ENU rotation Q (..., 3, 3).
 
-    NED attitude ``Rz(heading) Ry(pitch) Rx(roll)`` (conventions §4, M_VER of NGA Eq. 3)
+    NED attitude ``Rz(heading) Ry(pitch) Rx(roll)`` (docs/conventions.md Section 4, M_VER of NGA Eq. 3)
     followed by NED -> ENU. Heading is the navigation azimuth, clockwise from north.
     """
     return _NED2ENU @ rot_xyz(roll, pitch, heading)

@@ -31,7 +31,8 @@ from pathlib import Path
 
 import numpy as np
 
-from lidarcal.csm.propagation import relative_covariance, sqrtm_psd
+from lidarcal.csm.accuracy import relative_covariance
+from lidarcal.csm.propagation import sqrtm_psd
 from lidarcal.errors import InputError
 
 log = logging.getLogger(__name__)

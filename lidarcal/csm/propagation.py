@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from lidarcal.csm.accuracy import relative_covariance  # noqa: F401  (re-exported)
 from lidarcal.errors import InputError
 
 log = logging.getLogger(__name__)
@@ -87,13 +88,13 @@ class OnDemandMetadata:
 
     @classmethod
     def from_uncertainty(cls, unc: dict, time_span=(0.0, 1.0), **betas):
-        """Constant metadata from a TPU uncertainty dict (:func:`lidarcal.csm.tpu.load_uncertainty`).
+        """Constant metadata from a TPU uncertainty dict (:func:`lidarcal.csm.uncertainty.load_uncertainty`).
 
         Position: GNSS sigmas plus lever-arm sigmas (taken isotropic, ground frame);
         line of sight: IMU + boresight (+ scan angle on omega, beam divergence / 4 on omega, phi).
         """
-        from lidarcal.csm.tpu import _normalise
-        u = _normalise(unc)
+        from lidarcal.csm.uncertainty import normalise_uncertainty
+        u = normalise_uncertainty(unc)
         lever = max(u["lever_arm_x"], u["lever_arm_y"], u["lever_arm_z"]) ** 2
         pos = np.diag([u["sensor_x"] ** 2 + lever, u["sensor_y"] ** 2 + lever, u["sensor_z"] ** 2 + lever])
         bd = (u["beam_divergence"] / 4) ** 2
@@ -227,14 +228,6 @@ def point_covariances(model, xyz, times, meta: OnDemandMetadata):
     C = meta.sensor_covariance(times)
     out = A @ C @ np.swapaxes(A, -1, -2)
     return 0.5 * (out + np.swapaxes(out, -1, -2))
-
-
-def relative_covariance(full, i=0, j=1):
-    """NGA Eq. A-15 / B-5: Sigma_i + Sigma_j - Sigma_ij - Sigma_ij^T from a (3n,3n) matrix."""
-    full = np.asarray(full, float)
-    a, b = slice(3 * i, 3 * i + 3), slice(3 * j, 3 * j + 3)
-    rel = full[a, a] + full[b, b] - full[a, b] - full[a, b].T
-    return 0.5 * (rel + rel.T)
 
 
 def relative_point_covariance(model, p1, t1, p2, t2, meta: OnDemandMetadata, meas_cov=None):

@@ -53,7 +53,7 @@ def run_demo(out, preset: str = "bcit", seed: int = 1, progress=None, steps=STEP
 
         report.table([(k, to_display(k, v), "arcsec" if k in ANGLE_PARAMS else ("m" if k in ("dX", "dY", "dZ", "dr") else ""))
                       for k, v in ctx.mission.biases.items()], header=("bias", "injected", "unit"),
-                     caption="Injected system biases (conventions Section 2)")
+                     caption="Injected system biases (docs/conventions.md Section 2)")
     for i, name in enumerate(steps, start=1):
         try:
             mod = importlib.import_module(f"{__name__}.steps_{name}")

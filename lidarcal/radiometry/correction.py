@@ -1,5 +1,5 @@
 """Range, incidence and atmosphere normalisation of LiDAR intensity (Habib Section 3, Eq. 35-36;
-conventions Section 5).
+docs/conventions.md Section 5).
 
 For an extended Lambertian target the radar equation (Habib Eq. 35 with Eq. 36) reduces to
 ``P_r ~ P_t rho cos(theta) eta_atm(R) / R^2``, so the corrected value is
@@ -108,7 +108,7 @@ def correct_intensity(xyz, gps_time, intensity, trajectory, *, visibility_km: fl
                       prf=None, prf_reference: Optional[float] = None,
                       u16_scale: Optional[float] = None, check_time: bool = True,
                       progress=None, cancel=None) -> IntensityResult:
-    """Range-, incidence- and atmosphere-normalised intensity (Habib Eq. 35-36, conventions §5).
+    """Range-, incidence- and atmosphere-normalised intensity (Habib Eq. 35-36, docs/conventions.md Section 5).
 
     ``trajectory`` is a :class:`lidarcal.trajectory.Trajectory` in the cloud's CRS (anything
     with ``.position(t)`` and optionally ``.check_covers(t, what)``). ``normals`` (N, 3) may be

@@ -1,4 +1,4 @@
-"""Coordinate conversions for the sensor model, all through pyproj (conventions Section 4).
+"""Coordinate conversions for the sensor model, all through pyproj (docs/conventions.md Section 4).
 
 Coordinates are (…,3) arrays in the units and the *x, y, z* order of their CRS as pyproj's
 ``always_xy=True`` sees them: easting, northing, height for projected CRSs; longitude,

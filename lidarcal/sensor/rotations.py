@@ -16,7 +16,7 @@ collinearity equations: ``opk_matrix(w, p, k) == (rot_x(w) @ rot_y(p) @ rot_z(k)
 Shapes: every angle argument may be a scalar or an array of shape (N,); the result is (3, 3)
 for scalars and (N, 3, 3) otherwise (angles broadcast against each other). Angles in radians.
 
-Frames (NGA Section 3; conventions Section 4):
+Frames (NGA Section 3; docs/conventions.md Section 4):
   scanner (z along the laser) -> sensor (z nadir, x forward) -> gimbal -> platform
   (x forward, y right wing, z down) -> local vertical (N, E, down along gravity) ->
   ellipsoid tangential NED (down along the ellipsoid normal) -> ECEF.
@@ -172,7 +172,7 @@ def m_sen(scan_across, scan_along=0.0):
     scan-angle sign: negative is left of nadir in the flight direction) and a positive
     along-track angle points it forward (+x). A single-axis (oscillating mirror or rotating
     polygon) scanner has ``scan_along = 0``; a Palmer / two-axis scanner uses both. Note the
-    Habib/conventions Section 1 angle ``beta = atan(x / z)`` has the opposite sign for a level
+    Habib/docs/conventions.md Section 1 angle ``beta = atan(x / z)`` has the opposite sign for a level
     platform (``beta = -scan_across``) because ``z`` is negative there.
     """
     return matmul(rot_x(-np.asarray(scan_across, dtype=float)), rot_y(scan_along))

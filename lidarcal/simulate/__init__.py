@@ -8,7 +8,7 @@ PRF, wandering attitude, correlated GNSS errors), casts every pulse with the *tr
 parameters (:mod:`.raycast`, NGA Eq. 3 through :func:`lidarcal.sensor.pointscanner.forward_local`)
 and stores the points as the system computes them with the *nominal* parameters
 (:mod:`.run`), so that ``X_stored - X_true ~= A(x, z, k, beta) @ delta`` (Habib Eq. 7-8,
-conventions Section 2) plus the noise. Intensities follow the radar equation (conventions
+docs/conventions.md Section 2) plus the noise. Intensities follow the radar equation (conventions
 Section 5) and are quantised to uint16. Files: see :mod:`.mission`.
 
 Land cover codes (= LAS classification written): 2 soil, 3 grass, 5 tree, 6 built-up.
@@ -46,7 +46,7 @@ def simulate(preset: str = "small", out_dir=None, seed: int = 1, biases=None, ov
     """Simulate mission ``preset`` ('small' or 'bcit') into ``out_dir``; deterministic per seed.
 
     ``biases``: None (the preset defaults, Habib Table 2 exp. II), 'zero', a dict name -> value
-    in conventions Section 2 units (m, rad, unitless; missing names keep the defaults) or JSON
+    in docs/conventions.md Section 2 units (m, rad, unitless; missing names keep the defaults) or JSON
     text / a JSON file path. ``overrides``: dict of settings replacing the preset's (see
     :mod:`.presets`; e.g. ``NOISE_FREE`` switches off wander and noise). ``progress``: callable
     ``progress(fraction, message)``. ``workers``: processes simulating strips in parallel

@@ -20,7 +20,7 @@ Files in ``out_dir`` (all written atomically):
   ``strip{N}_reflectance``, ``strip{N}_incidence`` (rad), ``strip{N}_class``, and
   ``strip{N}_range`` (true range, m), ``strip{N}_fraction`` (share of the beam energy of the
   return); ``control_xyz`` (true control coordinates).
-- ``mission.json``: every setting, the injected biases (conventions Section 2 units and in
+- ``mission.json``: every setting, the injected biases (docs/conventions.md Section 2 units and in
   arc-seconds), the seed, the CRS, the extinction coefficient, strip facts and file names.
 """
 from __future__ import annotations
@@ -223,7 +223,7 @@ def write_outputs(out: Path, settings, biases, seed, scene, lines, written, cont
         "biases": biases, "biases_display": biases_display(biases),
         "bias_units": {"dX": "m", "dY": "m", "dZ": "m", "dw": "rad", "dphi": "rad", "dk": "rad",
                        "dr": "m", "dS": "1"},
-        "bias_convention": "x_used = x_true + delta (conventions Section 2); biases_display: "
+        "bias_convention": "x_used = x_true + delta (docs/conventions.md Section 2); biases_display: "
                            "dw dphi dk in arc-seconds",
         "extinction_per_m": extra["extinction_per_m"],
         "scene": scene.summary(),

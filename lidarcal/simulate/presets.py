@@ -20,7 +20,7 @@ points, a few hundred thousand points.
 Default biases: Habib Table 2, experiment II (pitch -29.0", roll -91.0", heading 3.6",
 range 0.118 m, scale 0.000104) and lever-arm biases chosen here: dX = +0.03 m (lateral),
 dY = -0.02 m (along-track), dZ = 0 (the paper holds the vertical lever arm at its in-situ
-value; a non-zero dZ could not be told from dr, conventions Section 3).
+value; a non-zero dZ could not be told from dr, docs/conventions.md Section 3).
 """
 from __future__ import annotations
 

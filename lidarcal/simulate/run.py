@@ -1,7 +1,7 @@
 """The simulation itself: true physics with the true parameters, points stored as the system
 computes them with the nominal ones.
 
-Bias convention (conventions Section 2, Habib Eq. 5-7): the system uses parameters
+Bias convention (docs/conventions.md Section 2, Habib Eq. 5-7): the system uses parameters
 ``x_used = x_true + delta``. The nominal (used) values are: boresight zero, lever arm
 ``lever_arm_m``, range correction zero, mirror scale 1. So the *true* sensor has
 
@@ -141,7 +141,7 @@ def simulate_strip(line, scene, settings, biases, rng, extinction, progress=None
 
     Geometry: NGA Eq. 3 (local level) with the true sensor for the ray, with the observations
     and the nominal sensor for the stored point. Intensity: the radar equation for an extended
-    Lambertian target (Habib Eq. 35-36, conventions Section 5)::
+    Lambertian target (Habib Eq. 35-36, docs/conventions.md Section 5)::
 
         I = G * (P_t / P_t,ref) * f * rho * cos(theta) * (R_ref / R)^2 * eta(R) / eta(R_ref)
 

@@ -19,7 +19,7 @@ ARCSEC = math.pi / (180.0 * 3600.0)
 def parse_biases(text):
     """'dX=0.1, dw=20' -> {'dX': 0.1, 'dw': 20 arc-seconds in rad}; '' -> None (preset defaults).
 
-    Decision: the dialog speaks arc-seconds for the boresight angles (conventions §7) and
+    Decision: the dialog speaks arc-seconds for the boresight angles (docs/conventions.md Section 7) and
     metres / unitless for the others; the engine gets radians.
     """
     text = (text or "").strip()
