@@ -9,6 +9,7 @@ STAMP     := $(VENV)/.lidarcal-setup
 .PHONY: setup demo test test-fast bench plugin clean
 
 setup: $(STAMP)
+	@echo 'lidarcal is installed in $(VENV); put it on PATH with:  . $(VENV)/bin/activate'
 
 $(STAMP): pyproject.toml Makefile
 	@missing=$$(for p in $(DEBS); do dpkg-query -W -f='$${Status}\n' $$p 2>/dev/null | grep -q 'install ok installed' || echo $$p; done); \
