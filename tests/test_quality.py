@@ -1,9 +1,6 @@
 """Quality assessment (Habib Section 2.4 / 5.2): ICPatch strip-pair transforms, check points,
 profiles, the ``quality`` sub-command. Known answers: closed-form rigid motions applied to a
 copy of a strip, a plane where TIN interpolation is exact, and the simulator's injected biases.
-
-Owned by the *quality* helper (with lidarcal/quality.py, lidarcal/cli/cmd_quality.py,
-docs/quality.md): please do not overwrite; put other tests of lidarcal.quality in another file.
 """
 from __future__ import annotations
 

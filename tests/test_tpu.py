@@ -1,6 +1,7 @@
 """Per-point TPU (lidarcal.csm.tpu): closed forms, file formats, real samples vs Monte Carlo."""
 import hashlib
 import json
+import zlib
 
 import numpy as np
 import pytest
@@ -225,7 +226,7 @@ def test_each_error_source_alone_matches_monte_carlo(real_data, key):
     u = load_uncertainty(real_data / "ncalm-titan" / "Titan-C2-1064nm.json")
     u1 = dict(ZERO, **{key: u[key]})
     idx = np.linspace(0, s.n - 1, 12).astype(int)
-    C, _ = _compare(s.xyz[idx], s.gps_time[idx], tr, u1, seed=hash(key) % 1000, m=2000)
+    C, _ = _compare(s.xyz[idx], s.gps_time[idx], tr, u1, seed=zlib.crc32(key.encode()) % 1000, m=2000)  # stable across runs
     assert np.all(np.einsum("nii->n", C) > 0)
 
 

@@ -1,7 +1,7 @@
 """``lidarcal calibrate`` and ``lidarcal apply`` (Habib Sections 2 and 5.1, Eq. 13).
 
 Thin wrappers: argument parsing, reading inputs, calling :mod:`lidarcal.calibration`, writing
-outputs atomically. (``lidarcal quality`` lives in ``cmd_quality.py``, owned by the quality room.)
+outputs atomically. (``lidarcal quality`` lives in ``cmd_quality.py``.)
 """
 from __future__ import annotations
 

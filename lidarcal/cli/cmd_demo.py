@@ -1,6 +1,8 @@
 """``lidarcal demo``: simulate a mission and run the whole chain, ending in an HTML report."""
 from __future__ import annotations
 
+import sys
+
 from .common import add_common, progress_bar
 
 
@@ -18,7 +20,15 @@ def register(sub) -> None:
 def _run(args) -> int:
     from ..demo import run_demo
 
-    path = run_demo(args.out, preset=args.preset, seed=args.seed,
-                    progress=progress_bar("demo", not args.no_progress))
-    print(f"report: {path.resolve()}")
+    bar = progress_bar("demo", not args.no_progress)
+
+    def announce(line: str) -> None:     # one line per step, above the progress bar
+        if bar is None:
+            print(line, flush=True)
+        else:
+            from tqdm import tqdm
+
+            tqdm.write(line, file=sys.stdout)
+
+    run_demo(args.out, preset=args.preset, seed=args.seed, progress=bar, announce=announce)
     return 0

@@ -108,15 +108,8 @@ class BlockResult:
         return rows
 
 
-def block_adjust(models, ties: TieObservations, control=None, adjust=DEFAULT_ADJUST, use_prior=True,
-                 max_iter=10, tol=1e-6, progress=None, cancel=None) -> BlockResult:
-    """NGA 6.2 block adjustment (Eq. 57-62) of the swath ``models`` (modified in place).
-
-    ``control``: optional ``(point_indices (C,), xyz (C,3), cov (C,3,3) or sigma)`` ground
-    control. ``adjust``: parameter names to solve (others held at their current values).
-    ``use_prior``: add each model's parameter covariance as a-priori weight (Eq. 61).
-    """
-    models = list(models)
+def _check_inputs(models, ties, control, adjust):
+    """Refuse inputs a block adjustment cannot use: ``(parameter indices, J tie points, counts)``."""
     m = len(models)
     if m < 1:
         raise InputError("block adjustment needs at least one swath model")
@@ -126,7 +119,6 @@ def block_adjust(models, ties: TieObservations, control=None, adjust=DEFAULT_ADJ
     idx = [PARAM_NAMES.index(a) if a in PARAM_NAMES else None for a in adjust]
     if None in idx or not idx:
         raise InputError(f"adjust must name parameters of {PARAM_NAMES}, got {adjust}")
-    u = len(idx)
     K = ties.xyz.shape[0]
     if ties.swath.min(initial=0) < 0 or ties.swath.max(initial=0) >= m:
         raise InputError(f"tie swath indices must be 0..{m - 1}")
@@ -136,9 +128,11 @@ def block_adjust(models, ties: TieObservations, control=None, adjust=DEFAULT_ADJ
         raise InputError("every tie point index 0..J-1 needs at least one observation")
     if len(np.unique(ties.swath)) < min(m, 2) and control is None:
         raise DegenerateError("tie points are seen in one swath only: give overlapping swaths or control")
-    W = np.linalg.inv(ties.cov)  # (K,3,3)
+    return idx, J, counts
 
-    # control
+
+def _control_arrays(control, J):
+    """Ground control ``(point_indices, xyz, cov or sigma)`` as (indices, xyz, weights) arrays."""
     ctrl_idx = np.zeros(0, int)
     ctrl_xyz = np.zeros((0, 3))
     ctrl_W = np.zeros((0, 3, 3))
@@ -151,6 +145,24 @@ def block_adjust(models, ties: TieObservations, control=None, adjust=DEFAULT_ADJ
         ctrl_W = np.linalg.inv(cc)
         if ctrl_idx.size and (ctrl_idx.min() < 0 or ctrl_idx.max() >= J):
             raise InputError(f"control point indices must refer to tie points 0..{J - 1}")
+    return ctrl_idx, ctrl_xyz, ctrl_W
+
+
+def block_adjust(models, ties: TieObservations, control=None, adjust=DEFAULT_ADJUST, use_prior=True,
+                 max_iter=10, tol=1e-6, progress=None, cancel=None) -> BlockResult:
+    """NGA 6.2 block adjustment (Eq. 57-62) of the swath ``models`` (modified in place).
+
+    ``control``: optional ``(point_indices (C,), xyz (C,3), cov (C,3,3) or sigma)`` ground
+    control. ``adjust``: parameter names to solve (others held at their current values).
+    ``use_prior``: add each model's parameter covariance as a-priori weight (Eq. 61).
+    """
+    models = list(models)
+    m = len(models)
+    idx, J, counts = _check_inputs(models, ties, control, adjust)
+    u = len(idx)
+    K = ties.xyz.shape[0]
+    W = np.linalg.inv(ties.cov)  # (K,3,3)
+    ctrl_idx, ctrl_xyz, ctrl_W = _control_arrays(control, J)
 
     prior_vals = np.array([mod.params[idx] for mod in models])           # (m,u)
     prior_W = [np.linalg.pinv(mod.param_cov[np.ix_(idx, idx)]) for mod in models] if use_prior else None

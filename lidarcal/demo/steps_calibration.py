@@ -9,7 +9,6 @@ the quality assessment (Habib Tables 3-4, Figure 4) to the demo report. Sets
 from __future__ import annotations
 
 import logging
-import time
 
 import numpy as np
 
@@ -27,9 +26,9 @@ def run(ctx, report) -> None:
     strips = read_strips(m.strip_paths)
     traj = m.trajectory()
     control = read_control(m.control_path)
-    t0 = time.perf_counter()
-    res = calibrate(strips, traj, control=control, progress=sub_progress(ctx.progress, 0.0, 0.6))
-    t_cal = time.perf_counter() - t0
+    with ctx.part("calibrate (Habib steps 1-7)"):
+        res = calibrate(strips, traj, control=control, progress=sub_progress(ctx.progress, 0.0, 0.6))
+    t_cal = ctx.part_time("calibrate (Habib steps 1-7)")
     cal_path = res.save(ctx.out / "calibration.json")
     ctx.products["calibration"] = cal_path
 
@@ -37,24 +36,24 @@ def run(ctx, report) -> None:
     out_dir.mkdir(parents=True, exist_ok=True)
     truth = m.truth()
     corrected, rows = [], []
-    t1 = time.perf_counter()
-    for i, s in enumerate(strips):
-        xyz, corr = apply_calibration(s, traj, res)
-        path = out_dir / f"{s.name or f'strip{i + 1}'}.laz"
-        write_las(path, s, xyz=xyz, extra_dims={"corr_x": corr[:, 0].astype("f4"),
-                                                "corr_y": corr[:, 1].astype("f4"),
-                                                "corr_z": corr[:, 2].astype("f4")})
-        corrected.append(path)
-        if i < len(truth) and "xyz" in truth[i] and truth[i]["xyz"].shape == s.xyz.shape:
-            t = truth[i]["xyz"]
-            before = float(np.sqrt(np.mean(np.sum((s.xyz - t) ** 2, axis=1))))
-            after = float(np.sqrt(np.mean(np.sum((xyz - t) ** 2, axis=1))))
-            row = [s.name, s.n, f"{before:.3f}", f"{after:.3f}"]
-            if res.trajectory_errors:   # the strip adjustment of the same model (apply --trajectory-errors)
-                adj, _ = apply_calibration(s, traj, res, trajectory_errors=True)
-                row.append(f"{float(np.sqrt(np.mean(np.sum((adj - t) ** 2, axis=1)))):.3f}")
-            rows.append(row)
-    t_apply = time.perf_counter() - t1
+    with ctx.part("apply Habib Eq. 13, write the corrected strips, compare with truth"):
+        for i, s in enumerate(strips):
+            xyz, corr = apply_calibration(s, traj, res)
+            path = out_dir / f"{s.name or f'strip{i + 1}'}.laz"
+            write_las(path, s, xyz=xyz, extra_dims={"corr_x": corr[:, 0].astype("f4"),
+                                                    "corr_y": corr[:, 1].astype("f4"),
+                                                    "corr_z": corr[:, 2].astype("f4")})
+            corrected.append(path)
+            if i < len(truth) and "xyz" in truth[i] and truth[i]["xyz"].shape == s.xyz.shape:
+                t = truth[i]["xyz"]
+                before = float(np.sqrt(np.mean(np.sum((s.xyz - t) ** 2, axis=1))))
+                after = float(np.sqrt(np.mean(np.sum((xyz - t) ** 2, axis=1))))
+                row = [s.name, s.n, f"{before:.3f}", f"{after:.3f}"]
+                if res.trajectory_errors:   # the strip adjustment of the same model (apply --trajectory-errors)
+                    adj, _ = apply_calibration(s, traj, res, trajectory_errors=True)
+                    row.append(f"{float(np.sqrt(np.mean(np.sum((adj - t) ** 2, axis=1)))):.3f}")
+                rows.append(row)
+    t_apply = ctx.part_time("apply Habib Eq. 13, write the corrected strips, compare with truth")
     ctx.products["corrected_strips"] = corrected
 
     report.heading("Geometric calibration (Habib Section 2)")
@@ -79,21 +78,11 @@ def run(ctx, report) -> None:
             head.append("after, estimated GNSS/INS errors also removed (m)")
         report.table(rows, head,
                      caption="Reconstruction (Habib Eq. 13) against the simulator's true coordinates")
-    try:
-        from ..quality import calibration_report
+    from ..quality import assess_quality, calibration_report
 
-        calibration_report(res, report)
-    except Exception as exc:  # the quality room's module may be in flux; keep the demo going
-        log.warning("calibration report section unavailable: %s", exc)
-    try:
-        from ..quality import assess_quality
-
+    calibration_report(res, report)
+    with ctx.part("quality assessment (Habib Tables 3-4, Figure 4)"):
         q = assess_quality(strips, traj, control=control, calibration=res,
                            progress=sub_progress(ctx.progress, 0.6, 1.0))
-        q.report(report)
-        try:
-            ctx.products["quality_figures"] = q.save_profiles(ctx.out / "figures")
-        except Exception as exc:  # figures are optional
-            log.warning("profiles not saved: %s", exc)
-    except ImportError as exc:
-        report.warning(f"quality assessment not available: {exc}")
+    q.report(report)
+    ctx.products["quality_figures"] = q.save_profiles(ctx.out / "figures")

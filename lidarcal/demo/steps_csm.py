@@ -20,9 +20,6 @@ from ..progress import tick
 
 log = logging.getLogger(__name__)
 
-LE90_K = 1.6448536269514722   # two-sided 90 % of a normal
-CE90_K = 2.1459660262893472   # circular normal, 90 %
-
 
 def mission_uncertainty(settings) -> dict:
     """TPU uncertainty dict from the simulator's error settings (metres, radians)."""
@@ -35,12 +32,9 @@ def mission_uncertainty(settings) -> dict:
 
 
 def _ce_le(cov, sz):
-    try:
-        from ..csm.accuracy import ce, le
-        return np.asarray(ce(cov, p=0.9), float), np.asarray(le(sz, p=0.9), float)
-    except ImportError:  # circular approximation when the CE/LE module is absent
-        sc = np.sqrt(0.5 * (cov[..., 0, 0] + cov[..., 1, 1]))
-        return CE90_K * sc, LE90_K * np.asarray(sz)
+    from ..csm.accuracy import ce, le
+
+    return np.asarray(ce(cov, p=0.9), float), np.asarray(le(sz, p=0.9), float)
 
 
 def tpu_experiment(mission, max_points=200_000, seed=0):

@@ -44,19 +44,10 @@ def _calibration_delta(calibration):
     if calibration is None:
         return None, None, None
     if isinstance(calibration, (str, Path)):
-        try:
-            from ..calibration import CalibrationResult
-        except ImportError:  # pragma: no cover - calibration module not present
-            CalibrationResult = None
-        if CalibrationResult is not None:
-            res = CalibrationResult.load(calibration)
-            return res.delta.copy(), float(res.options.get("dt", 0.5)), str(calibration)
-        import json
+        from ..calibration import CalibrationResult
 
-        path = Path(calibration)
-        if not path.is_file():
-            raise InputError(f"{path} does not exist; give the calibration.json written by `lidarcal calibrate`")
-        calibration = json.loads(path.read_text())
+        res = CalibrationResult.load(calibration)
+        return res.delta.copy(), float(res.options.get("dt", 0.5)), str(calibration)
     if hasattr(calibration, "delta"):
         opts = getattr(calibration, "options", {}) or {}
         return np.asarray(calibration.delta, float).reshape(8), float(opts.get("dt", 0.5)), "calibration result"
@@ -271,7 +262,14 @@ def assess_arrays(before: Sequence, after: Optional[Sequence] = None, names=None
             check(cancel)
             sp = sub_progress(progress, 0.1 + 0.75 * run / n_runs, 0.1 + 0.75 * (run + 1) / n_runs)
             try:
-                entry[state] = strip_pair_transform(clouds[i], clouds[j], progress=sp, cancel=cancel, **opts)
+                label = f"pair {entry['pair']} ({names[i]}, {names[j]}) {state}"
+                entry[state] = strip_pair_transform(clouds[i], clouds[j], progress=sp, cancel=cancel,
+                                                    **{"label": label, **opts})
+                t = entry[state]
+                if not t.converged:
+                    result.warnings.append(f"{label} calibration: ICPatch did not converge in {t.iterations} "
+                                           f"iterations (last update {t.last_update:.2g} m); its transformation "
+                                           "is the last iterate")
             except (InputError, DegenerateError) as exc:
                 if not is_auto(pairs):
                     raise type(exc)(f"strip pair {entry['pair']} ({names[i]}, {names[j]}): {exc}") from None

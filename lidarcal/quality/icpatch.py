@@ -61,13 +61,15 @@ class PairTransform:
     mean_before: float = float("nan")
     mean_after: float = float("nan")
     sigma0: float = float("nan")
+    last_update: float = float("nan")
 
     def to_dict(self) -> dict:
         out = {"centroid": [float(v) for v in self.centroid], "rms_before": float(self.rms_before),
                "rms_after": float(self.rms_after), "mean_distance_before": _num(self.mean_before),
                "mean_distance_after": _num(self.mean_after), "n": int(self.n),
                "n_before": int(self.n_before), "iterations": int(self.iterations),
-               "converged": bool(self.converged), "sigma0": _num(self.sigma0), "parameters": {}}
+               "converged": bool(self.converged), "sigma0": _num(self.sigma0),
+               "last_update_m": _num(self.last_update), "parameters": {}}
         for j, name in enumerate(TRANSFORM_NAMES):
             d = {"value": float(self.params[j]), "sigma": _num(self.sigmas[j]), "status": self.status[j],
                  "unit": TRANSFORM_UNITS[j]}
@@ -137,7 +139,7 @@ def strip_pair_transform(strip_a_xyz, strip_b_xyz, *, max_distance: float = 1.5,
                          max_points: int = 20_000, min_pairs: int = 50, robust: bool = True,
                          min_visibility: float = 1e-3, max_edge: float = 6.0, normal: str = "plane",
                          k_plane: int = 8, max_roughness: float = 0.2, tilt_snr: float = 3.0,
-                         seed: int = 0, progress=None, cancel=None) -> PairTransform:
+                         seed: int = 0, label: str = "", progress=None, cancel=None) -> PairTransform:
     """ICPatch (Habib Section 2.4, refs [26, 27]): the rigid transformation co-aligning two strips.
 
     ``strip_a_xyz``, ``strip_b_xyz``: (n, 3) ground coordinates. Returns a
@@ -151,7 +153,8 @@ def strip_pair_transform(strip_a_xyz, strip_b_xyz, *, max_distance: float = 1.5,
     decimetres of noise). Iteration stops when the translation update and the rotation update
     times the overlap radius are both below ``tol`` metres, or, from the sixth iteration on, when
     they no longer contract (an update above 0.8 of the previous one and below 5 tol: the
-    jitter of re-selected point-patch pairs). Raises :class:`InputError` when
+    jitter of re-selected point-patch pairs). ``label`` names the pair in the warning given when
+    the iteration does not converge (e.g. ``"pair 1-2 (strip1, strip2) before"``). Raises :class:`InputError` when
     the strips do not overlap and :class:`DegenerateError` when too few point-patch pairs are
     found.
     """
@@ -198,7 +201,7 @@ def strip_pair_transform(strip_a_xyz, strip_b_xyz, *, max_distance: float = 1.5,
     rms_before = mean_before = float("nan")
     n_before = 0
     it = 0
-    prev_update = float("inf")
+    prev_update = update = float("inf")
     for it in range(1, max_iterations + 1):
         check(cancel)
         tick(progress, (it - 1) / (max_iterations + 1), f"ICPatch iteration {it}")
@@ -264,12 +267,13 @@ def strip_pair_transform(strip_a_xyz, strip_b_xyz, *, max_distance: float = 1.5,
     params = np.concatenate([T, Rotation.from_matrix(R).as_euler("XYZ")])
     tick(progress, 1.0, "ICPatch done")
     if not converged:
-        log.warning("ICPatch did not converge in %d iterations (last update above %g m)", max_iterations, tol)
+        log.warning("ICPatch%s did not converge in %d iterations (last update %.2g m, tolerance %g m)",
+                    f" of {label}" if label else "", max_iterations, update, tol)
     return PairTransform(params=params, sigmas=sig, rms_before=rms_before,
                          rms_after=float(np.sqrt(np.mean(dist ** 2))), n=int(idx.size), iterations=it,
                          centroid=centroid, status=tuple("fixed" if f else "estimated" for f in fixed),
                          converged=converged, n_before=n_before, mean_before=mean_before,
-                         mean_after=float(np.mean(dist)), sigma0=sigma0)
+                         mean_after=float(np.mean(dist)), sigma0=sigma0, last_update=update)
 
 
 def _solve(N: np.ndarray, rhs: np.ndarray, min_visibility: float):

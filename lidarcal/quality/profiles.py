@@ -122,7 +122,8 @@ def profile_figure(strips_before, strips_after=None, start_xy=None, end_xy=None,
 
     ``strips_before`` / ``strips_after``: lists of (n, 3) arrays (same strips, same order).
     Without ``start_xy``/``end_xy`` the line is chosen by :func:`auto_profile_line`. Points
-    within ``width / 2`` of the line are drawn, one colour per strip. Returns a matplotlib
+    within ``width / 2`` of the line are drawn, one colour per strip; the legend names only the
+    strips that have points on the line. Returns a matplotlib
     ``Figure`` (Agg, not registered with pyplot); raises :class:`InputError` when the line
     holds no point.
     """
@@ -145,6 +146,8 @@ def profile_figure(strips_before, strips_after=None, start_xy=None, end_xy=None,
     for r, (label, _) in enumerate(panels):
         for col, ax in enumerate(grid[r]):
             for i, (d, z) in enumerate(prof[r]):
+                if d.size == 0:         # a strip without points on the line is neither drawn nor named
+                    continue
                 ax.scatter(d, z, s=6 if col == 0 else 12, color=STRIP_COLOURS[i % len(STRIP_COLOURS)],
                            label=names[i], alpha=0.8, linewidths=0)
             ax.grid(True, alpha=0.3)

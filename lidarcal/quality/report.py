@@ -23,7 +23,8 @@ def quality_sections(q, report):
         report.paragraph("No overlapping strip pair was assessed.")
     for p in q.pairs:
         if p.get("error"):
-            report.warning(f"pair {p['pair']}: {p['error']}")
+            report.warning(f"pair {p['pair']}: {p['error']}",
+                           concerns=f"strip pair {p['pair']} ({p.get('a', '')}, {p.get('b', '')})")
     if q.control_before is not None:
         report.heading("Absolute accuracy: check points (Habib Table 4)")
         report.paragraph("Residuals LiDAR minus check point, heights from each covering strip's TIN. A surface "
@@ -39,7 +40,7 @@ def quality_sections(q, report):
         for k, png in enumerate(pngs):
             report.figure(png, f"Profile {k + 1} across a building, strips in colour, before and after")
     for w in q.warnings:
-        report.warning(w)
+        report.warning(w, concerns="quality assessment")
     return report
 
 
@@ -99,5 +100,5 @@ def calibration_report(res, report=None):
     rep.table(rows, ["pair", "relation", "pairs before", "RMS normal distance before (m)", "pairs after",
                      "RMS after (m)"])
     for w in res.warnings:
-        rep.warning(w)
+        rep.warning(w, concerns="calibration")
     return rep
