@@ -72,6 +72,7 @@ class Report:
         self._parts: list[str] = []
         self._sections: list[tuple[str, str]] = []      # (anchor, title) of the level-2 headings
         self.warnings: list[tuple[str, str]] = []       # (section it concerns, text)
+        self.listed_warnings: list[tuple[str, str]] = []   # what warnings_section listed
 
     @property
     def section(self) -> str:
@@ -148,6 +149,7 @@ class Report:
             if (concerns, text) not in seen:
                 seen.add((concerns, text))
                 rows.append((concerns, text))
+        self.listed_warnings = rows
         self.heading("Warnings")
         if rows:
             self.table(rows, header=("concerns", "warning"),

@@ -157,10 +157,11 @@ def run_demo(out, preset: str = "bcit", seed: int = 1, progress=None, steps=STEP
     report.warnings_section(catcher.rows)
     path = report.save(out / "report.html")
     n_files, n_bytes = _size(out)
+    n_warn = len(report.listed_warnings)
     ctx.summary = {"report": str(path), "files": n_files, "bytes": n_bytes,
-                   "seconds": time.perf_counter() - t_start, "warnings": len(catcher.rows)}
+                   "seconds": time.perf_counter() - t_start, "warnings": n_warn}
     ctx.say(f"report: {path.resolve()}")
     ctx.say(f"wrote {n_files} files, {n_bytes / 1e6:.0f} MB in {out.resolve()} "
-            f"in {ctx.summary['seconds']:.0f} s; {len(catcher.rows)} warning(s), listed at the end of the report")
+            f"in {ctx.summary['seconds']:.0f} s; {n_warn} warning(s), listed at the end of the report")
     tick(progress, 1.0, "demo done")
     return path
