@@ -102,6 +102,41 @@ def triangulate(xy: np.ndarray) -> Delaunay:
     return tin
 
 
+class TileSurface:
+    """TIN and kd-tree of one tile's surface points, built once and reused by every iteration
+    (the calibration's strip and control tiles, the ICPatch tiles of :mod:`lidarcal.quality`).
+
+    ``build(surf, tin_idx)`` triangulates ``surf[tin_idx]`` (all points by default) in XY and puts
+    every point of ``surf`` in a kd-tree (the plane fits use them all); ``tin`` is ``False`` when
+    the points cannot be triangulated (collinear or too few), ``None`` before ``build``.
+    """
+
+    def __init__(self, surf=None, tin_idx=None):
+        self.surface = None
+        self.tin = None
+        self.tree = None
+        self.tin_idx = None
+        self.tree2 = None   # optional 2D kd-tree (the calibration's control tiles)
+        if surf is not None:
+            self.build(surf, tin_idx)
+
+    def build(self, surf, tin_idx=None) -> bool:
+        """Build once; True when the tile has a usable TIN."""
+        if self.tin is None:
+            self.surface = surf
+            self.tin_idx = np.arange(surf.shape[0]) if tin_idx is None else tin_idx
+            try:
+                self.tin = triangulate(surf[self.tin_idx, :2])
+            except (QhullError, ValueError):
+                self.tin = False
+            self.tree = cKDTree(surf)
+        return self.tin is not False
+
+    @property
+    def ok(self) -> bool:
+        return self.tin is not None and self.tin is not False
+
+
 def _triangle_normals(v0, v1, v2):
     nrm = np.cross(v1 - v0, v2 - v0)
     length = np.linalg.norm(nrm, axis=-1, keepdims=True)

@@ -1,4 +1,5 @@
-"""Strip pairs: parsing a user's ``--pairs`` and naming how two flight lines relate.
+"""Strip pairs: parsing a user's ``--pairs``, finding the overlapping ones, naming how two flight
+lines relate.
 
 Shared by :mod:`lidarcal.calibration` and :mod:`lidarcal.quality`. Strips are numbered 1..n
 in the order they are read; pairs are returned 0-based.
@@ -47,3 +48,24 @@ def relation(ka: float, kb: float) -> str:
         return "unknown"
     d = abs((ka - kb + np.pi) % (2 * np.pi) - np.pi)
     return "same" if d < np.radians(30) else ("opposite" if d > np.radians(150) else "crossing")
+
+
+def overlapping_pairs(clouds, min_overlap: float = 0.05, max_points: int = 20_000, cell: float = 10.0):
+    """Every pair ``(i, j)``, ``i < j``, of ``clouds`` ((n, 2+) arrays) whose footprints overlap by at
+    least ``min_overlap`` of the smaller one (:func:`lidarcal.correspondence.overlap_fraction` on
+    ``cell`` squares, each cloud thinned to about ``max_points``).
+
+    Returns ``(chosen, fractions)``: the chosen pairs in order, and the overlap of every pair
+    tried, ``{(i, j): fraction}`` (the skipped ones too, for the messages).
+    """
+    from .correspondence import overlap_fraction
+
+    thin = [np.asarray(c)[:: max(1, len(c) // max_points)] for c in clouds]
+    chosen, fractions = [], {}
+    for i in range(len(thin)):
+        for j in range(i + 1, len(thin)):
+            f = float(overlap_fraction(thin[i], thin[j], cell=cell))
+            fractions[(i, j)] = f
+            if f >= min_overlap:
+                chosen.append((i, j))
+    return chosen, fractions

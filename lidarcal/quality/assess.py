@@ -11,9 +11,8 @@ from typing import List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from ..correspondence import overlap_fraction
 from ..errors import DegenerateError, InputError
-from ..pairs import is_auto, parse_pairs, relation
+from ..pairs import is_auto, overlapping_pairs, parse_pairs, relation
 from ..progress import check, sub_progress, tick
 from .checkpoints import check_point_accuracy
 from .icpatch import ARCSEC, _as_xyz, strip_pair_transform
@@ -232,14 +231,8 @@ def assess_arrays(before: Sequence, after: Optional[Sequence] = None, names=None
     chosen = parse_pairs(pairs, len(before))
     overlaps = {}
     if chosen is None:
-        chosen = []
-        sub = [b[:: max(1, b.shape[0] // 20000)] for b in before]
-        for i in range(len(before)):
-            for j in range(i + 1, len(before)):
-                f = overlap_fraction(sub[i], sub[j])
-                if f >= min_overlap:
-                    chosen.append((i, j))
-                    overlaps[(i, j)] = float(f)
+        chosen, fractions = overlapping_pairs(before, min_overlap)
+        overlaps = {k: fractions[k] for k in chosen}
         if not chosen and len(before) > 1:
             msg = (f"no two of the {len(before)} strips overlap (by at least {min_overlap:.0%} of the smaller "
                    "footprint); relative accuracy needs overlapping strips (check their CRS)")

@@ -8,10 +8,9 @@ from dataclasses import dataclass, field
 from typing import Optional, Tuple
 
 import numpy as np
-from scipy.spatial import QhullError, cKDTree
 from scipy.spatial.transform import Rotation
 
-from ..correspondence import make_tiles, point_to_patch, triangulate
+from ..correspondence import TileSurface, make_tiles, point_to_patch
 from ..errors import DegenerateError, InputError
 from ..progress import check, tick
 from ..robust import robust_scale, tukey_weights
@@ -104,24 +103,11 @@ def _tukey(r: np.ndarray, scale: float) -> np.ndarray:
     return tukey_weights(r, scale, min_scale=1e-6)
 
 
-class _TileSurface:
-    """TIN and kd-tree of strip B inside one tile, built once (B never moves)."""
-
-    def __init__(self, tile, b_xyz):
-        self.tile = tile
-        self.surface = b_xyz[tile.idx_b]
-        try:
-            self.tin = triangulate(self.surface[:, :2])
-        except (QhullError, ValueError):
-            self.tin = None
-        self.tree = cKDTree(self.surface) if self.tin is not None else None
-
-
 def _match(tiles, surfaces, moved_a, opts):
     """Point-to-patch pairs of the moved A points on B, all tiles: (idx_a, normal, distance)."""
     ia, nn, dd = [], [], []
     for tile, surf in zip(tiles, surfaces):
-        if surf.tin is None or tile.idx_a.size == 0:
+        if not surf.ok or tile.idx_a.size == 0:
             continue
         c = point_to_patch(moved_a[tile.idx_a], surf.surface, tin=surf.tin, tree=surf.tree, **opts)
         if c.n:
@@ -192,7 +178,7 @@ def strip_pair_transform(strip_a_xyz, strip_b_xyz, *, max_distance: float = 1.5,
     a = a[used]
     centroid = a.mean(axis=0)
     radius = float(np.sqrt(np.mean(np.sum((a - centroid) ** 2, axis=1)))) or 1.0
-    surfaces = [_TileSurface(t, b) for t in tiles]
+    surfaces = [TileSurface(b[t.idx_b]) for t in tiles]    # B never moves: built once
 
     T = np.zeros(3)
     R = np.eye(3)
