@@ -125,7 +125,7 @@ def test_demo_announces_each_step_lists_logged_warnings_and_says_what_it_wrote(t
     page = path.read_text(encoding="utf-8")
     assert '<nav class="toc">' in page
     times = page[page.index(">Run times<"):]
-    assert re.search(r"<td>    first part</td><td>\d+\.\d s</td>", times)
+    assert re.search(r"<td>fake › first part</td><td>\d+\.\d s</td>", times)
     warn = page[page.index(">Warnings<"):]
     assert "<td>Fake step</td><td>a warning on the page</td>" in warn
     assert "<td>step fake: quality assessment</td><td>ICPatch of pair 1-2 (a, b) after did not converge</td>" in warn

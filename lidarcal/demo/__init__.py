@@ -58,9 +58,12 @@ class DemoContext:
         """Time a part of the current step (announced, and listed in the run-time table)."""
         t0 = time.perf_counter()
         yield
-        dt = time.perf_counter() - t0
-        self.parts.append((self.step, name, dt))
-        self.say(f"      {name}: {dt:.1f} s")
+        self.record(name, time.perf_counter() - t0)
+
+    def record(self, name: str, seconds: float) -> None:
+        """A part of the current step timed elsewhere."""
+        self.parts.append((self.step, name, float(seconds)))
+        self.say(f"      {name}: {seconds:.1f} s")
 
     def part_time(self, name: str) -> float:
         return sum(t for s, n, t in self.parts if s == self.step and n == name)
@@ -148,7 +151,7 @@ def run_demo(out, preset: str = "bcit", seed: int = 1, progress=None, steps=STEP
         rows = []
         for name, t, status in timings:
             rows.append((name, f"{t:.1f} s", status))
-            rows.extend((f"    {part}", f"{dt:.1f} s", "") for s, part, dt in ctx.parts if s == name)
+            rows.extend((f"{name} › {part}", f"{dt:.1f} s", "") for s, part, dt in ctx.parts if s == name)
         rows.append(("total", f"{time.perf_counter() - t_start:.1f} s", ""))
         report.table(rows, header=("step", "time", "status"),
                      caption="Wall-clock time of each step and of its parts (the times quoted above)")

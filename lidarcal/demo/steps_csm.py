@@ -139,7 +139,8 @@ def run(ctx, report):
 
     mission = ctx.mission
     report.heading("NGA sensor model: TPU, CE90/LE90, block adjustment")
-    rows, maps, unc = tpu_experiment(mission)
+    with ctx.part("TPU of every point (NGA Appendix A)"):
+        rows, maps, unc = tpu_experiment(mission)
     tick(ctx.progress, 0.5, "csm: TPU done")
     report.paragraph(
         "Per-point total propagated uncertainty (NGA Eq. A-2, A-3) from the simulator's own error "
@@ -169,7 +170,8 @@ def run(ctx, report):
     report.figure(fig, "TPU map: vertical standard deviation of every point (all strips)")
     plt.close(fig)
 
-    b = block_experiment(mission)
+    with ctx.part("block adjustment (NGA 6.2)"):
+        b = block_experiment(mission)
     tick(ctx.progress, 0.9, "csm: block adjustment done")
     rc, rf = b["control"], b["free"]
     sig = rc.sigmas()

@@ -328,6 +328,8 @@ def run(ctx, report) -> None:
     out = Path(ctx.out) / "radiometry"
     res = radiometric_experiment(ctx.mission, out, ctx.products.get("corrected_strips"),
                                  progress=sub_progress(ctx.progress, 0.0, 1.0))
+    for name, seconds in res.timings.items():
+        ctx.record(name, seconds)
     ctx.products["intensity_strips"] = res.paths["intensity_strips"]
     ctx.products.setdefault("rasters", {}).update({k: v for k, v in res.paths.items() if k != "intensity_strips"})
 
