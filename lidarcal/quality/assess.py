@@ -200,17 +200,75 @@ def _val(d, key):
     return float(d[key])
 
 
+def _pair_transforms(before, after, names, chosen, overlaps, headings, pairs, icpatch, workers, warnings,
+                     progress=None, cancel=None):
+    """ICPatch of every chosen pair, before and (given) after, on a thread pool: the pair entries of
+    :class:`QualityResult`, in the order of ``chosen``. A pair that fails is an entry with
+    ``error`` when the pairs were chosen automatically, an error naming the pair otherwise; a
+    transform that did not converge adds a warning naming its pair."""
+    import os
+    from concurrent.futures import ThreadPoolExecutor
+
+    opts = dict(icpatch or {})
+    entries, jobs = [], []
+    for (i, j) in chosen:
+        entry = {"pair": f"{i + 1}-{j + 1}", "a": names[i], "b": names[j],
+                 "relation": relation(headings[i], headings[j]), "overlap": overlaps.get((i, j))}
+        entries.append(entry)
+        jobs += [(entry, state, clouds[i], clouds[j]) for state, clouds in (("before", before), ("after", after))
+                 if clouds is not None]
+    workers = max(1, min(workers or min(4, os.cpu_count() or 1), len(jobs) or 1))
+    done = [0]
+
+    def one(job):
+        entry, state, a, b = job
+        check(cancel)
+        label = f"pair {entry['pair']} ({entry['a']}, {entry['b']}) {state}"
+        sp = None
+        if workers == 1:
+            k = done[0]
+            sp = sub_progress(progress, 0.1 + 0.75 * k / len(jobs), 0.1 + 0.75 * (k + 1) / len(jobs))
+        try:
+            return strip_pair_transform(a, b, progress=sp, cancel=cancel, **{"label": label, **opts}), None
+        except (InputError, DegenerateError) as exc:
+            return None, exc
+        finally:
+            done[0] += 1
+            tick(progress, 0.1 + 0.75 * done[0] / len(jobs), f"ICPatch {label}")
+
+    if workers == 1:
+        results = [one(job) for job in jobs]
+    else:
+        with ThreadPoolExecutor(workers) as pool:
+            results = list(pool.map(one, jobs))
+    for (entry, state, _, _), (t, exc) in zip(jobs, results):
+        label = f"pair {entry['pair']} ({entry['a']}, {entry['b']}) {state}"
+        if exc is not None:
+            if not is_auto(pairs):
+                raise type(exc)(f"strip pair {entry['pair']} ({entry['a']}, {entry['b']}): {exc}") from None
+            entry["error"] = f"{state}: {exc}"
+            entry[state] = None
+            log.warning("pair %s %s: %s", entry["pair"], state, exc)
+            continue
+        entry[state] = t
+        if not t.converged:
+            warnings.append(f"{label} calibration: ICPatch did not converge in {t.iterations} iterations "
+                            f"(last update {t.last_update:.2g} m); its transformation is the last iterate")
+    return entries
+
+
 def assess_arrays(before: Sequence, after: Optional[Sequence] = None, names=None, control=None, pairs="auto",
                   progress=None, cancel=None, *, min_overlap: float = 0.05, profile: bool = True,
                   profile_line=None, profile_width: float = 2.0, n_profiles: int = 3,
                   icpatch: Optional[dict] = None, check_options: Optional[dict] = None, headings=None,
-                  surface_masks=None,
+                  surface_masks=None, workers: Optional[int] = None,
                   result: Optional[QualityResult] = None) -> QualityResult:
     """The work of :func:`assess_quality` on strips given as (n, 3) arrays (before and after).
 
     ``n_profiles``: profiles across the largest buildings when no ``profile_line`` is given;
     ``headings``: grid heading per strip (for the pair relation); ``surface_masks``: per strip
-    a boolean mask of the points the check-point TIN uses (None: all).
+    a boolean mask of the points the check-point TIN uses (None: all); ``workers``: threads for the
+    strip-pair transforms (default: up to 4, one per core; the result does not depend on it).
     """
     import time
 
@@ -243,34 +301,8 @@ def assess_arrays(before: Sequence, after: Optional[Sequence] = None, names=None
         raise InputError("one strip and no check points: nothing to assess; give two or more overlapping "
                          "strips (relative accuracy) or check points (--control) for the absolute accuracy")
     headings = list(headings) if headings is not None else [float("nan")] * len(before)
-    opts = dict(icpatch or {})
-    n_runs = max(len(chosen) * (2 if after is not None else 1), 1)
-    run = 0
-    for (i, j) in chosen:
-        entry = {"pair": f"{i + 1}-{j + 1}", "a": names[i], "b": names[j],
-                 "relation": relation(headings[i], headings[j]), "overlap": overlaps.get((i, j))}
-        for state, clouds in (("before", before), ("after", after)):
-            if clouds is None:
-                continue
-            check(cancel)
-            sp = sub_progress(progress, 0.1 + 0.75 * run / n_runs, 0.1 + 0.75 * (run + 1) / n_runs)
-            try:
-                label = f"pair {entry['pair']} ({names[i]}, {names[j]}) {state}"
-                entry[state] = strip_pair_transform(clouds[i], clouds[j], progress=sp, cancel=cancel,
-                                                    **{"label": label, **opts})
-                t = entry[state]
-                if not t.converged:
-                    result.warnings.append(f"{label} calibration: ICPatch did not converge in {t.iterations} "
-                                           f"iterations (last update {t.last_update:.2g} m); its transformation "
-                                           "is the last iterate")
-            except (InputError, DegenerateError) as exc:
-                if not is_auto(pairs):
-                    raise type(exc)(f"strip pair {entry['pair']} ({names[i]}, {names[j]}): {exc}") from None
-                entry["error"] = f"{state}: {exc}"
-                entry[state] = None
-                log.warning("pair %s %s: %s", entry["pair"], state, exc)
-            run += 1
-        result.pairs.append(entry)
+    result.pairs.extend(_pair_transforms(before, after, names, chosen, overlaps, headings, pairs, icpatch,
+                                         workers, result.warnings, progress, cancel))
     result.timings["pairs_s"] = round(time.time() - t1, 3)
 
     t2 = time.time()
@@ -310,7 +342,8 @@ def assess_arrays(before: Sequence, after: Optional[Sequence] = None, names=None
 def assess_quality(strips, trajectory=None, control=None, calibration=None, pairs="auto", progress=None,
                    cancel=None, *, min_overlap: float = 0.05, profile: bool = True, profile_line=None,
                    profile_width: float = 2.0, n_profiles: int = 3, icpatch: Optional[dict] = None,
-                   check_options: Optional[dict] = None, corrected=None) -> QualityResult:
+                   check_options: Optional[dict] = None, corrected=None,
+                   workers: Optional[int] = None) -> QualityResult:
     """Relative and absolute accuracy of strips before and after calibration (Habib Section 2.4, 5.2).
 
     ``strips``: :class:`lidarcal.io.las.Strip` objects or LAS/LAZ paths; ``trajectory``: a
@@ -322,7 +355,8 @@ def assess_quality(strips, trajectory=None, control=None, calibration=None, pair
     '1-2,3-4'. ``icpatch``: options of :func:`strip_pair_transform`. Check points are compared
     with the TIN of the last returns when the strips record returns. ``corrected``: instead of
     ``calibration``, the already corrected strips (Strips, paths or (n, 3) arrays, same order
-    and points as ``strips``, e.g. written by ``lidarcal apply``).
+    and points as ``strips``, e.g. written by ``lidarcal apply``). ``workers``: threads for the
+    strip-pair transforms (:func:`assess_arrays`).
     """
     import time
 
@@ -369,7 +403,7 @@ def assess_quality(strips, trajectory=None, control=None, calibration=None, pair
                   min_overlap=min_overlap, profile=profile, profile_line=profile_line,
                   profile_width=profile_width, n_profiles=n_profiles, icpatch=icpatch, check_options=check_options,
                   headings=[_flight_heading(s) for s in strips],
-                  surface_masks=[_last_returns(s) for s in strips], result=result)
+                  surface_masks=[_last_returns(s) for s in strips], workers=workers, result=result)
     result.timings["total_s"] = round(time.time() - t0, 3)
     return result
 
