@@ -14,6 +14,9 @@ import numpy as np
 
 log = logging.getLogger(__name__)
 
+#: ICPatch options of the demo's quality assessment (a transform needs spread, not every point)
+DEMO_ICPATCH = {"max_tiles": 6, "max_points": 10_000}
+
 
 def run(ctx, report) -> None:
     from ..biasmodel import ANGLE_PARAMS, ARCSEC, PARAM_NAMES
@@ -35,7 +38,7 @@ def run(ctx, report) -> None:
     out_dir = ctx.out / "corrected"
     out_dir.mkdir(parents=True, exist_ok=True)
     truth = m.truth()
-    corrected, rows = [], []
+    corrected, corrected_xyz, rows = [], [], []
     with ctx.part("apply Habib Eq. 13, write the corrected strips, compare with truth"):
         for i, s in enumerate(strips):
             xyz, corr = apply_calibration(s, traj, res)
@@ -44,6 +47,7 @@ def run(ctx, report) -> None:
                                                     "corr_y": corr[:, 1].astype("f4"),
                                                     "corr_z": corr[:, 2].astype("f4")})
             corrected.append(path)
+            corrected_xyz.append(xyz)
             if i < len(truth) and "xyz" in truth[i] and truth[i]["xyz"].shape == s.xyz.shape:
                 t = truth[i]["xyz"]
                 before = float(np.sqrt(np.mean(np.sum((s.xyz - t) ** 2, axis=1))))
@@ -53,6 +57,7 @@ def run(ctx, report) -> None:
                     adj, _ = apply_calibration(s, traj, res, trajectory_errors=True)
                     row.append(f"{float(np.sqrt(np.mean(np.sum((adj - t) ** 2, axis=1)))):.3f}")
                 rows.append(row)
+    ctx.products["in_memory"] = {"strips": strips, "truth": truth, "corrected_xyz": corrected_xyz}
     t_apply = ctx.part_time("apply Habib Eq. 13, write the corrected strips, compare with truth")
     ctx.products["corrected_strips"] = corrected
 
@@ -82,7 +87,11 @@ def run(ctx, report) -> None:
 
     calibration_report(res, report)
     with ctx.part("quality assessment (Habib Tables 3-4, Figure 4)"):
-        q = assess_quality(strips, traj, control=control, calibration=res,
+        q = assess_quality(strips, traj, control=control, calibration=res, icpatch=DEMO_ICPATCH,
                            progress=sub_progress(ctx.progress, 0.6, 1.0))
+    report.paragraph("The quality assessment below runs ICPatch on "
+                     f"{DEMO_ICPATCH['max_tiles']} tiles and {DEMO_ICPATCH['max_points']} points of each pair "
+                     "(`lidarcal quality` uses 12 tiles and 20000 points by default): half the time, sigmas "
+                     "about 1.4 times larger.")
     q.report(report)
     ctx.products["quality_figures"] = q.save_profiles(ctx.out / "figures")

@@ -173,8 +173,12 @@ def _check_points(truth_map, training, rng, n=1010):
 
 def radiometric_experiment(mission, out: Path, corrected_strips: Optional[List] = None,
                            resolution: float = 1.0, seed: int = 11, write_strips: bool = True,
-                           progress=None) -> ExperimentResult:
-    """The whole radiometry/classification experiment on a simulated mission (module docstring)."""
+                           progress=None, strips=None, truth=None) -> ExperimentResult:
+    """The whole radiometry/classification experiment on a simulated mission (module docstring).
+
+    ``corrected_strips``: paths of the calibrated strips or their (n, 3) coordinates; ``strips``,
+    ``truth``: the mission's strips and truth when already in memory (read from the mission
+    otherwise)."""
     import time
 
     from ..classify import (MaximumLikelihoodClassifier, accuracy_report, classify_stack, confusion_matrix,
@@ -189,13 +193,13 @@ def radiometric_experiment(mission, out: Path, corrected_strips: Optional[List] 
     res = ExperimentResult()
     settings = getattr(mission, "settings", {}) or {}
     traj_path = getattr(mission, "sbet_path", None) or getattr(mission, "csv_path", None)
-    strips = [read_las(p) for p in mission.strip_paths]
+    strips = list(strips) if strips is not None else [read_las(p) for p in mission.strip_paths]
     crs = strips[0].crs or getattr(mission, "crs", None)
     traj = mission.trajectory() if hasattr(mission, "trajectory") else read_trajectory(traj_path, crs=crs)
-    truth = _truth(mission, len(strips))
+    truth = truth if truth is not None else _truth(mission, len(strips))
     t0 = time.perf_counter()
     if corrected_strips:
-        geo = [read_las(p).xyz for p in corrected_strips]
+        geo = [c if isinstance(c, np.ndarray) else read_las(c).xyz for c in corrected_strips]
         res.geometry_source = "calibration step (estimated biases)"
     else:
         geo = [true_geometric_correction(s, traj, getattr(mission, "biases", {}) or {}) for s in strips]
@@ -326,8 +330,10 @@ def run(ctx, report) -> None:
     from ..radiometry import vmr_figure
 
     out = Path(ctx.out) / "radiometry"
-    res = radiometric_experiment(ctx.mission, out, ctx.products.get("corrected_strips"),
-                                 progress=sub_progress(ctx.progress, 0.0, 1.0))
+    mem = ctx.products.pop("in_memory", {})       # the calibration step's strips, truth, corrected xyz
+    res = radiometric_experiment(ctx.mission, out, mem.get("corrected_xyz") or ctx.products.get("corrected_strips"),
+                                 progress=sub_progress(ctx.progress, 0.0, 1.0), strips=mem.get("strips"),
+                                 truth=mem.get("truth"))
     for name, seconds in res.timings.items():
         ctx.record(name, seconds)
     ctx.products["intensity_strips"] = res.paths["intensity_strips"]

@@ -93,10 +93,10 @@ def check_point_accuracy(strips_xyz: Sequence, control, *, max_edge: float = 5.0
         raise InputError("no check point has X, Y and Z; a surface check needs all three")
     dz = np.full((len(cp), len(strips)), np.nan)
     dn = np.full((len(cp), len(strips)), np.nan)
+    cp_tree = cKDTree(cp.xyz[:, :2])             # a few check points: query the strip against them
     for j, s in enumerate(strips):
-        tree = cKDTree(s[:, :2])
-        near = tree.query_ball_point(cp.xyz[:, :2], r=radius)
-        sel = np.unique(np.concatenate([np.asarray(x, np.int64) for x in near])) if len(near) else []
+        d, _ = cp_tree.query(s[:, :2], distance_upper_bound=radius * (1 + 1e-12))
+        sel = np.flatnonzero(np.isfinite(d))     # the points within ``radius`` of a check point
         if len(sel) < 3:
             continue
         z, n = _tin_heights(s[sel], cp.xyz, max_edge)
