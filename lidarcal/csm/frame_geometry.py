@@ -2,48 +2,28 @@
 derivatives (NGA Eq. 48-49) and the ARDC refraction constant with its derivatives (NGA Eq. 5).
 
 ``opk_and_derivatives(omega, phi, kappa)`` returns ``M = M_kappa M_phi M_omega`` (ground ->
-sensor, NGA Eq. 48) and ``dM/domega, dM/dphi, dM/dkappa``. It equals
-:func:`lidarcal.sensor.rotations.opk_matrix` (checked by the tests); it is written out here
-because the collinearity partials need the derivative of every factor.
+sensor, NGA Eq. 48) and ``dM/domega, dM/dphi, dM/dkappa``, from the one rotation module,
+:mod:`lidarcal.sensor.rotations` (docs/conventions.md Section 4).
 """
 from __future__ import annotations
 
 import numpy as np
 
 from ..errors import InputError
+from ..sensor.rotations import opk_matrix, opk_matrix_derivatives
 
 __all__ = ["opk_and_derivatives", "ardc_k"]
-
-
-def _m_omega(w):
-    c, s = np.cos(w), np.sin(w)
-    return (np.array([[1.0, 0.0, 0.0], [0.0, c, s], [0.0, -s, c]]),
-            np.array([[0.0, 0.0, 0.0], [0.0, -s, c], [0.0, -c, -s]]))
-
-
-def _m_phi(p):
-    c, s = np.cos(p), np.sin(p)
-    return (np.array([[c, 0.0, -s], [0.0, 1.0, 0.0], [s, 0.0, c]]),
-            np.array([[-s, 0.0, -c], [0.0, 0.0, 0.0], [c, 0.0, -s]]))
-
-
-def _m_kappa(k):
-    c, s = np.cos(k), np.sin(k)
-    return (np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]]),
-            np.array([[-s, c, 0.0], [-c, -s, 0.0], [0.0, 0.0, 0.0]]))
 
 
 def opk_and_derivatives(omega: float, phi: float, kappa: float):
     """NGA Eq. 48: ``M = M_kappa @ M_phi @ M_omega`` and its three partial derivatives.
 
     ``M`` maps ground-frame components to sensor-frame components (``a = k M A``, NGA Eq. 46).
-    Returns ``(M, dM_domega, dM_dphi, dM_dkappa)``, each (3, 3).
+    Returns ``(M, dM_domega, dM_dphi, dM_dkappa)``, each (3, 3): :func:`opk_matrix` and
+    :func:`opk_matrix_derivatives` of :mod:`lidarcal.sensor.rotations`.
     """
-    mw, dw = _m_omega(float(omega))
-    mp, dp = _m_phi(float(phi))
-    mk, dk = _m_kappa(float(kappa))
-    m = mk @ mp @ mw
-    return m, mk @ mp @ dw, mk @ dp @ mw, dk @ mp @ mw
+    w, p, k = float(omega), float(phi), float(kappa)
+    return (opk_matrix(w, p, k), *opk_matrix_derivatives(w, p, k))
 
 
 def ardc_k(sensor_height_m, ground_height_m):

@@ -41,7 +41,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from lidarcal.errors import InputError
-from lidarcal.sensor.rotations import euler_zyx
+from lidarcal.sensor.rotations import euler_zyx, euler_zyx_derivatives
 
 log = logging.getLogger(__name__)
 
@@ -62,23 +62,9 @@ def rot_xyz(omega, phi, kappa):
 
 
 def rot_xyz_derivatives(omega, phi, kappa):
-    """Analytic d/domega, d/dphi, d/dkappa of :func:`rot_xyz` -> three (..., 3, 3) arrays."""
-    omega, phi, kappa = np.broadcast_arrays(*(np.asarray(a, float) for a in (omega, phi, kappa)))
-    cr, sr = np.cos(omega), np.sin(omega)
-    cp, sp = np.cos(phi), np.sin(phi)
-    ch, sh = np.cos(kappa), np.sin(kappa)
-    z, o = np.zeros_like(cr), np.ones_like(cr)
-
-    def m(rows):
-        return np.stack([np.stack(r, -1) for r in rows], -2)
-
-    Rx = m([[o, z, z], [z, cr, -sr], [z, sr, cr]])
-    Ry = m([[cp, z, sp], [z, o, z], [-sp, z, cp]])
-    Rz = m([[ch, -sh, z], [sh, ch, z], [z, z, o]])
-    dRx = m([[z, z, z], [z, -sr, -cr], [z, cr, -sr]])
-    dRy = m([[-sp, z, cp], [z, z, z], [-cp, z, -sp]])
-    dRz = m([[-sh, -ch, z], [ch, -sh, z], [z, z, z]])
-    return Rz @ Ry @ dRx, Rz @ dRy @ Rx, dRz @ Ry @ Rx
+    """Analytic d/domega, d/dphi, d/dkappa of :func:`rot_xyz` -> three (..., 3, 3) arrays
+    (:func:`lidarcal.sensor.rotations.euler_zyx_derivatives`)."""
+    return euler_zyx_derivatives(omega, phi, kappa)
 
 
 def platform_to_ground(roll, pitch, heading):

@@ -34,6 +34,7 @@ import numpy as np
 from lidarcal.csm.accuracy import relative_covariance
 from lidarcal.csm.propagation import sqrtm_psd
 from lidarcal.errors import InputError
+from lidarcal.sensor.rotations import opk_matrix
 
 log = logging.getLogger(__name__)
 
@@ -45,14 +46,9 @@ SIDECAR_SUFFIX = ".covsets.json"
 
 def uvw_rotation(theta1, theta2, theta3):
     """NGA Appendix C: M = M3(theta3) M2(theta2) M1(theta1), the sequential rotations about
-    x, the once-rotated y and the twice-rotated z (Eq. 49 form); ``uvw = M @ xyz``."""
-    c1, s1 = np.cos(theta1), np.sin(theta1)
-    c2, s2 = np.cos(theta2), np.sin(theta2)
-    c3, s3 = np.cos(theta3), np.sin(theta3)
-    M1 = np.array([[1, 0, 0], [0, c1, s1], [0, -s1, c1]])
-    M2 = np.array([[c2, 0, -s2], [0, 1, 0], [s2, 0, c2]])
-    M3 = np.array([[c3, s3, 0], [-s3, c3, 0], [0, 0, 1]])
-    return M3 @ M2 @ M1
+    x, the once-rotated y and the twice-rotated z (Eq. 49 form); ``uvw = M @ xyz``: the
+    omega-phi-kappa matrix :func:`lidarcal.sensor.rotations.opk_matrix`."""
+    return opk_matrix(theta1, theta2, theta3)
 
 
 @dataclass

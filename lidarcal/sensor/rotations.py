@@ -26,7 +26,8 @@ from __future__ import annotations
 import numpy as np
 
 __all__ = [
-    "rot_x", "rot_y", "rot_z", "euler_zyx", "euler_zyx_angles", "m_sen", "m_gim", "m_pla",
+    "rot_x", "rot_y", "rot_z", "d_rot_x", "d_rot_y", "d_rot_z", "euler_zyx", "euler_zyx_angles",
+    "euler_zyx_derivatives", "opk_matrix_derivatives", "m_sen", "m_gim", "m_pla",
     "m_ver", "m_ell",
     "m_ecef", "opk_matrix", "beam_direction", "scan_angles_from_direction", "NED_TO_ENU",
     "ned_to_enu", "enu_to_ned", "matmul", "matvec", "tmatvec",
@@ -67,6 +68,27 @@ def rot_z(a):
     c, s = _cs(a)
     o, z = np.ones_like(c), np.zeros_like(c)
     return _stack([[c, -s, z], [s, c, z], [z, z, o]])
+
+
+def d_rot_x(a):
+    """d rot_x(a) / da."""
+    c, s = _cs(a)
+    z = np.zeros_like(c)
+    return _stack([[z, z, z], [z, -s, -c], [z, c, -s]])
+
+
+def d_rot_y(a):
+    """d rot_y(a) / da."""
+    c, s = _cs(a)
+    z = np.zeros_like(c)
+    return _stack([[-s, z, c], [z, z, z], [-c, z, -s]])
+
+
+def d_rot_z(a):
+    """d rot_z(a) / da."""
+    c, s = _cs(a)
+    z = np.zeros_like(c)
+    return _stack([[-s, -c, z], [c, -s, z], [z, z, z]])
 
 
 def matmul(*ms):
@@ -122,6 +144,12 @@ def euler_zyx_angles(m):
     m = np.asarray(m, dtype=float)
     pitch = -np.arcsin(np.clip(m[..., 2, 0], -1.0, 1.0))
     return np.arctan2(m[..., 2, 1], m[..., 2, 2]), pitch, np.arctan2(m[..., 1, 0], m[..., 0, 0])
+
+
+def euler_zyx_derivatives(roll, pitch, yaw):
+    """Analytic d/droll, d/dpitch, d/dyaw of :func:`euler_zyx`: three (..., 3, 3) arrays."""
+    rz, ry, rx = rot_z(yaw), rot_y(pitch), rot_x(roll)
+    return rz @ ry @ d_rot_x(roll), rz @ d_rot_y(pitch) @ rx, d_rot_z(yaw) @ ry @ rx
 
 
 def m_ver(roll, pitch, heading):
@@ -235,6 +263,13 @@ def opk_matrix(omega, phi, kappa):
     ``M = (rot_x(omega) @ rot_y(phi) @ rot_z(kappa)).T``.
     """
     return np.swapaxes(matmul(rot_x(omega), rot_y(phi), rot_z(kappa)), -1, -2)
+
+
+def opk_matrix_derivatives(omega, phi, kappa):
+    """Analytic d/domega, d/dphi, d/dkappa of :func:`opk_matrix`: three (..., 3, 3) arrays."""
+    t = lambda m: np.swapaxes(m, -1, -2)  # noqa: E731
+    mw, mp, mk = t(rot_x(omega)), t(rot_y(phi)), t(rot_z(kappa))
+    return (mk @ mp @ t(d_rot_x(omega)), mk @ t(d_rot_y(phi)) @ mw, t(d_rot_z(kappa)) @ mp @ mw)
 
 
 #: NED components -> ENU components (a symmetric permutation with a sign; its own inverse).
