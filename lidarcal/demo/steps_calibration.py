@@ -89,9 +89,10 @@ def run(ctx, report) -> None:
     with ctx.part("quality assessment (Habib Tables 3-4, Figure 4)"):
         q = assess_quality(strips, traj, control=control, calibration=res, icpatch=DEMO_ICPATCH,
                            progress=sub_progress(ctx.progress, 0.6, 1.0))
-    report.paragraph("The quality assessment below runs ICPatch on "
+    report.paragraph("The quality assessment below runs ICPatch on at most "
                      f"{DEMO_ICPATCH['max_tiles']} tiles and {DEMO_ICPATCH['max_points']} points of each pair "
-                     "(`lidarcal quality` uses 12 tiles and 20000 points by default): half the time, sigmas "
-                     "about 1.4 times larger.")
+                     "(`lidarcal quality` uses 12 tiles and 20000 points by default), to keep the demo short: "
+                     "on the small mission its sigmas are about 1.4 times larger and its shifts within 2 cm "
+                     "of the defaults' (benchmarks/bench_demo_quality.py).")
     q.report(report)
     ctx.products["quality_figures"] = q.save_profiles(ctx.out / "figures")
