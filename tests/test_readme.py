@@ -163,3 +163,26 @@ def test_the_option_parser_agrees_with_the_worked_example():
             parser.parse_args(argv)     # SystemExit (a failure) on a wrong option or a missing one
             n += 1
     assert n >= 7
+
+
+def test_the_first_hour_puts_lidarcal_on_path_before_using_it():
+    """The line that puts ``lidarcal`` on PATH comes before the first ``lidarcal`` command, the
+    Makefile's ``setup`` prints it, and the first hour's commands parse."""
+    text = README.read_text(encoding="utf-8")
+    first_hour = _code_blocks(text.split("## The first hour", 1)[1])[0]
+    lines = [ln.split("  #", 1)[0].strip() for ln in first_hour.splitlines()]
+    activate = lines.index(". .venv/bin/activate")
+    assert lines.index("make setup") < activate
+    first_cli = min(i for i, ln in enumerate(lines) if ln.startswith("lidarcal "))
+    assert activate < first_cli
+    assert text.index(". .venv/bin/activate") < min(m.start() for m in re.finditer(r"^lidarcal ", text, re.M))
+    makefile = (README.parent / "Makefile").read_text(encoding="utf-8")
+    setup = makefile.split("\nsetup:", 1)[1].split("\n\n", 1)[0]
+    assert "echo" in setup and ". $(VENV)/bin/activate" in setup
+    parser = build_parser()
+    for ln in lines[first_cli:]:
+        if ln.startswith("lidarcal "):
+            try:
+                parser.parse_args(shlex.split(ln)[1:])
+            except SystemExit as exc:       # --version prints and exits 0
+                assert exc.code == 0, ln
