@@ -143,11 +143,12 @@ class Report:
 
     def warnings_section(self, extra: Iterable[tuple[str, str]] = ()) -> "Report":
         """Append the section "Warnings": every warning of the page, and ``extra`` ones
-        (``(what it concerns, text)``, e.g. the log warnings of a run), once each."""
+        (``(what it concerns, text)``, e.g. the log warnings of a run), each text once (with what
+        it concerns where it was first given)."""
         seen, rows = set(), []
         for concerns, text in list(self.warnings) + list(extra):
-            if (concerns, text) not in seen:
-                seen.add((concerns, text))
+            if text not in seen:
+                seen.add(text)
                 rows.append((concerns, text))
         self.listed_warnings = rows
         self.heading("Warnings")

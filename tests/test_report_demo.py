@@ -69,7 +69,7 @@ def test_icpatch_non_convergence_names_its_pair_and_reaches_the_report(caplog):
     with caplog.at_level(logging.WARNING, logger="lidarcal"):
         t = strip_pair_transform(a, b, max_iterations=1, label="pair 1-2 (north, south) before")
     assert not t.converged and t.last_update > 5e-4
-    assert any("ICPatch of pair 1-2 (north, south) before did not converge" in r.getMessage()
+    assert any(r.getMessage().startswith("pair 1-2 (north, south) before: ICPatch did not converge in 1 ")
                for r in caplog.records)
     res = assess_arrays([a, b], names=["north", "south"], icpatch={"max_iterations": 1}, profile=False)
     assert any(w.startswith("pair 1-2 (north, south) before calibration: ICPatch did not converge in 1 ")
@@ -108,6 +108,7 @@ def test_demo_announces_each_step_lists_logged_warnings_and_says_what_it_wrote(t
             (ctx.out / "product.bin").write_bytes(b"y" * 2_000_000)
         report.heading("Fake step")
         report.warning("a warning on the page")
+        logging.getLogger("lidarcal.radiometry").warning("a warning on the page")   # listed once
         logging.getLogger("lidarcal.quality.icpatch").warning("ICPatch of pair 1-2 (a, b) after did not converge")
 
     step.run = run

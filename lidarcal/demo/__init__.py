@@ -139,9 +139,10 @@ def run_demo(out, preset: str = "bcit", seed: int = 1, progress=None, steps=STEP
                 mod.run(ctx, report)
                 status = "ok"
             except Exception as exc:  # the report must still come out
-                log.error("demo step %s failed: %s", name, exc)
+                msg = f"demo step {name} failed: {type(exc).__name__}: {exc}"
+                log.error(msg)
                 report.heading(f"{name}: failed")
-                report.warning(f"{type(exc).__name__}: {exc}", concerns=f"step {name}")
+                report.warning(msg, concerns=f"step {name}")
                 report.html("<pre>" + traceback.format_exc()[-3000:] + "</pre>")
                 status = f"failed: {exc}"
             timings.append((name, time.perf_counter() - t1, status))

@@ -223,7 +223,7 @@ def _pair_transforms(before, after, names, chosen, overlaps, headings, pairs, ic
     def one(job):
         entry, state, a, b = job
         check(cancel)
-        label = f"pair {entry['pair']} ({entry['a']}, {entry['b']}) {state}"
+        label = f"pair {entry['pair']} ({entry['a']}, {entry['b']}) {state} calibration"
         sp = None
         if workers == 1:
             k = done[0]
@@ -242,7 +242,6 @@ def _pair_transforms(before, after, names, chosen, overlaps, headings, pairs, ic
         with ThreadPoolExecutor(workers) as pool:
             results = list(pool.map(one, jobs))
     for (entry, state, _, _), (t, exc) in zip(jobs, results):
-        label = f"pair {entry['pair']} ({entry['a']}, {entry['b']}) {state}"
         if exc is not None:
             if not is_auto(pairs):
                 raise type(exc)(f"strip pair {entry['pair']} ({entry['a']}, {entry['b']}): {exc}") from None
@@ -251,9 +250,8 @@ def _pair_transforms(before, after, names, chosen, overlaps, headings, pairs, ic
             log.warning("pair %s %s: %s", entry["pair"], state, exc)
             continue
         entry[state] = t
-        if not t.converged:
-            warnings.append(f"{label} calibration: ICPatch did not converge in {t.iterations} iterations "
-                            f"(last update {t.last_update:.2g} m); its transformation is the last iterate")
+        if t.warning:
+            warnings.append(t.warning)
     return entries
 
 

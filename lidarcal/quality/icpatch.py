@@ -61,6 +61,8 @@ class PairTransform:
     mean_after: float = float("nan")
     sigma0: float = float("nan")
     last_update: float = float("nan")
+    #: the warning given when the iteration did not converge ('' otherwise)
+    warning: str = ""
 
     def to_dict(self) -> dict:
         out = {"centroid": [float(v) for v in self.centroid], "rms_before": float(self.rms_before),
@@ -140,7 +142,7 @@ def strip_pair_transform(strip_a_xyz, strip_b_xyz, *, max_distance: float = 1.5,
     times the overlap radius are both below ``tol`` metres, or, from the sixth iteration on, when
     they no longer contract (an update above 0.8 of the previous one and below 5 tol: the
     jitter of re-selected point-patch pairs). ``label`` names the pair in the warning given when
-    the iteration does not converge (e.g. ``"pair 1-2 (strip1, strip2) before"``). Raises :class:`InputError` when
+    the iteration does not converge (e.g. ``"pair 1-2 (strip1, strip2) before calibration"``). Raises :class:`InputError` when
     the strips do not overlap and :class:`DegenerateError` when too few point-patch pairs are
     found.
     """
@@ -252,14 +254,17 @@ def strip_pair_transform(strip_a_xyz, strip_b_xyz, *, max_distance: float = 1.5,
     sig[3:] /= radius
     params = np.concatenate([T, Rotation.from_matrix(R).as_euler("XYZ")])
     tick(progress, 1.0, "ICPatch done")
+    warning = ""
     if not converged:
-        log.warning("ICPatch%s did not converge in %d iterations (last update %.2g m, tolerance %g m)",
-                    f" of {label}" if label else "", max_iterations, update, tol)
+        warning = (f"{label + ': ' if label else ''}ICPatch did not converge in {it} iterations (last update "
+                   f"{update:.2g} m, tolerance {tol:g} m); the transformation is the last iterate")
+        log.warning(warning)
     return PairTransform(params=params, sigmas=sig, rms_before=rms_before,
                          rms_after=float(np.sqrt(np.mean(dist ** 2))), n=int(idx.size), iterations=it,
                          centroid=centroid, status=tuple("fixed" if f else "estimated" for f in fixed),
                          converged=converged, n_before=n_before, mean_before=mean_before,
-                         mean_after=float(np.mean(dist)), sigma0=sigma0, last_update=update)
+                         mean_after=float(np.mean(dist)), sigma0=sigma0, last_update=update,
+                         warning=warning)
 
 
 def _solve(N: np.ndarray, rhs: np.ndarray, min_visibility: float):
