@@ -1,4 +1,5 @@
-"""PDAL filters.python stage ``intensity``: range, incidence and atmosphere normalisation (Habib Eq. 35-36).
+"""PDAL filters.python stage ``intensity``: range, incidence and atmosphere normalisation of
+the intensity (Habib Eq. 35-36, docs/conventions.md Section 5).
 
 Writes ``Intensity`` and, when declared, ``intensity_corrected``, ``intensity_original``,
 ``incidence_angle``, ``range_m``, ``radiometric_flags``, strip by strip, as ``lidarcal

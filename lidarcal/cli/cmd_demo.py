@@ -1,6 +1,8 @@
 """``lidarcal demo``: simulate a mission and run the whole chain, ending in an HTML report."""
 from __future__ import annotations
 
+import sys
+
 from .common import add_common, check_numbers, progress_bar, run_files
 
 
@@ -20,8 +22,15 @@ def _run(args) -> int:
 
     check_numbers(args, "seed")
     run_files(folders=[("--out", args.out)])
+    bar = progress_bar("demo", not args.no_progress)
 
-    path = run_demo(args.out, preset=args.preset, seed=args.seed,
-                    progress=progress_bar("demo", not args.no_progress))
-    print(f"report: {path.resolve()}")
+    def announce(line: str) -> None:     # one line per step, above the progress bar
+        if bar is None:
+            print(line, flush=True)
+        else:
+            from tqdm import tqdm
+
+            tqdm.write(line, file=sys.stdout)
+
+    run_demo(args.out, preset=args.preset, seed=args.seed, progress=bar, announce=announce)
     return 0

@@ -16,7 +16,7 @@ collinearity equations: ``opk_matrix(w, p, k) == (rot_x(w) @ rot_y(p) @ rot_z(k)
 Shapes: every angle argument may be a scalar or an array of shape (N,); the result is (3, 3)
 for scalars and (N, 3, 3) otherwise (angles broadcast against each other). Angles in radians.
 
-Frames (NGA Section 3; conventions Section 4):
+Frames (NGA Section 3; docs/conventions.md Section 4):
   scanner (z along the laser) -> sensor (z nadir, x forward) -> gimbal -> platform
   (x forward, y right wing, z down) -> local vertical (N, E, down along gravity) ->
   ellipsoid tangential NED (down along the ellipsoid normal) -> ECEF.
@@ -26,7 +26,8 @@ from __future__ import annotations
 import numpy as np
 
 __all__ = [
-    "rot_x", "rot_y", "rot_z", "euler_zyx", "euler_zyx_angles", "m_sen", "m_gim", "m_pla",
+    "rot_x", "rot_y", "rot_z", "d_rot_x", "d_rot_y", "d_rot_z", "euler_zyx", "euler_zyx_angles",
+    "euler_zyx_derivatives", "opk_matrix_derivatives", "m_sen", "m_gim", "m_pla",
     "m_ver", "m_ell",
     "m_ecef", "opk_matrix", "beam_direction", "scan_angles_from_direction", "NED_TO_ENU",
     "ned_to_enu", "enu_to_ned", "matmul", "matvec", "tmatvec",
@@ -67,6 +68,27 @@ def rot_z(a):
     c, s = _cs(a)
     o, z = np.ones_like(c), np.zeros_like(c)
     return _stack([[c, -s, z], [s, c, z], [z, z, o]])
+
+
+def d_rot_x(a):
+    """d rot_x(a) / da."""
+    c, s = _cs(a)
+    z = np.zeros_like(c)
+    return _stack([[z, z, z], [z, -s, -c], [z, c, -s]])
+
+
+def d_rot_y(a):
+    """d rot_y(a) / da."""
+    c, s = _cs(a)
+    z = np.zeros_like(c)
+    return _stack([[-s, z, c], [z, z, z], [-c, z, -s]])
+
+
+def d_rot_z(a):
+    """d rot_z(a) / da."""
+    c, s = _cs(a)
+    z = np.zeros_like(c)
+    return _stack([[-s, -c, z], [c, -s, z], [z, z, z]])
 
 
 def matmul(*ms):
@@ -124,6 +146,12 @@ def euler_zyx_angles(m):
     return np.arctan2(m[..., 2, 1], m[..., 2, 2]), pitch, np.arctan2(m[..., 1, 0], m[..., 0, 0])
 
 
+def euler_zyx_derivatives(roll, pitch, yaw):
+    """Analytic d/droll, d/dpitch, d/dyaw of :func:`euler_zyx`: three (..., 3, 3) arrays."""
+    rz, ry, rx = rot_z(yaw), rot_y(pitch), rot_x(roll)
+    return rz @ ry @ d_rot_x(roll), rz @ d_rot_y(pitch) @ rx, d_rot_z(yaw) @ ry @ rx
+
+
 def m_ver(roll, pitch, heading):
     """NGA M_VER: platform frame -> local-vertical frame (IMU roll, pitch, heading).
 
@@ -172,7 +200,7 @@ def m_sen(scan_across, scan_along=0.0):
     scan-angle sign: negative is left of nadir in the flight direction) and a positive
     along-track angle points it forward (+x). A single-axis (oscillating mirror or rotating
     polygon) scanner has ``scan_along = 0``; a Palmer / two-axis scanner uses both. Note the
-    Habib/conventions Section 1 angle ``beta = atan(x / z)`` has the opposite sign for a level
+    Habib/docs/conventions.md Section 1 angle ``beta = atan(x / z)`` has the opposite sign for a level
     platform (``beta = -scan_across``) because ``z`` is negative there.
     """
     return matmul(rot_x(-np.asarray(scan_across, dtype=float)), rot_y(scan_along))
@@ -235,6 +263,13 @@ def opk_matrix(omega, phi, kappa):
     ``M = (rot_x(omega) @ rot_y(phi) @ rot_z(kappa)).T``.
     """
     return np.swapaxes(matmul(rot_x(omega), rot_y(phi), rot_z(kappa)), -1, -2)
+
+
+def opk_matrix_derivatives(omega, phi, kappa):
+    """Analytic d/domega, d/dphi, d/dkappa of :func:`opk_matrix`: three (..., 3, 3) arrays."""
+    t = lambda m: np.swapaxes(m, -1, -2)  # noqa: E731
+    mw, mp, mk = t(rot_x(omega)), t(rot_y(phi)), t(rot_z(kappa))
+    return (mk @ mp @ t(d_rot_x(omega)), mk @ t(d_rot_y(phi)) @ mw, t(d_rot_z(kappa)) @ mp @ mw)
 
 
 #: NED components -> ENU components (a symmetric permutation with a sign; its own inverse).
