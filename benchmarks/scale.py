@@ -1,0 +1,301 @@
+"""Benchmark: time and peak memory against points for apply, intensity, raster, geometry, tpu
+and calibrate, whole-file (today's path) and streamed (docs/scale.md).
+
+Usage:
+  python benchmarks/scale.py [--sizes 1,4,16] [--ops read,readwrite,apply,...] [--chunk 1000000]
+                             [--dir DIR] [--keep]
+
+For each size (millions of points) a synthetic LAZ strip pair is written (two opposite flight
+lines over a smooth terrain, 200 kHz, point format 6, EPSG:32611; the trajectory as text):
+``line1.laz`` holds the first line (the size asked for), ``line2.laz`` the second (for
+calibrate). Each operation runs in its own subprocess; its wall time and peak resident set
+(``os.wait4`` rusage of that child, i.e. getrusage of the process) are printed, and the
+ratio to the laspy read+write of the same strip (``readwrite``: ``laspy.read`` then
+``LasData.write`` of the same file, the floor of any product that rewrites the file).
+
+Operations: read (laspy read, coordinates and times), readwrite, apply_whole, apply
+(streamed), intensity_whole, intensity (streamed), raster_whole, raster (streamed),
+geometry, tpu (streamed), calibrate (the two lines, whole-file engine as today).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+RATE = 200_000.0     # pulses per second
+SPEED = 60.0         # m/s
+ALT = 1000.0         # m above the datum
+SCAN_HZ = 80.0
+HALF_FOV = 25.0      # degrees
+T0 = 306_600_000.0   # adjusted standard GPS time
+X0, Y0 = 500_000.0, 5_450_000.0
+SEP = 600.0          # m between the two lines
+GAP = 20.0           # s between the lines
+
+
+def terrain(x, y):
+    return 100.0 + 6.0 * np.sin(x / 53.0) + 4.0 * np.cos(y / 71.0) + 0.5 * np.sin((x + y) / 7.0)
+
+
+def _line(i, duration):
+    """Start time, start (x, y), direction (+1 north / -1 south) of line i (0 or 1)."""
+    if i == 0:
+        return T0, (X0, Y0), 1.0
+    t1 = T0 + duration + GAP
+    return t1, (X0 + SEP, Y0 + SPEED * duration), -1.0
+
+
+def write_trajectory(path, duration):
+    rows = []
+    for i in (0, 1):
+        ts, (xs, ys), d = _line(i, duration)
+        t = ts - 1.0 + np.arange(0, duration + 2.0, 0.005)
+        y = ys + d * SPEED * (t - ts)
+        heading = 0.0 if d > 0 else 180.0
+        rows.append(np.column_stack([t, np.full_like(t, xs), y, np.full_like(t, ALT),
+                                     np.zeros_like(t), np.zeros_like(t), np.full_like(t, heading)]))
+    # the turn between the lines: a straight join (no points fall there)
+    a, b = rows[0][-1], rows[1][0]
+    tj = np.arange(a[0] + 0.5, b[0] - 0.25, 0.5)
+    f = (tj - a[0]) / (b[0] - a[0])
+    join = np.column_stack([tj, a[1] + f * (b[1] - a[1]), a[2] + f * (b[2] - a[2]), np.full_like(tj, ALT),
+                            np.zeros_like(tj), np.zeros_like(tj), a[6] + f * (b[6] - a[6])])
+    allr = np.vstack([rows[0], join, rows[1]])
+    with open(path, "w") as fh:
+        fh.write("GpsTime,X,Y,Z,Roll,Pitch,Heading\n")
+        np.savetxt(fh, allr, fmt=["%.6f", "%.4f", "%.4f", "%.4f", "%.7f", "%.7f", "%.7f"], delimiter=",")
+
+
+def write_line(path, i, n, duration, seed, chunk=1_000_000):
+    """A LAZ flight line of ``n`` points written chunk by chunk (laspy's writer)."""
+    import laspy
+    import pyproj
+
+    rng = np.random.default_rng(seed + i)
+    ts, (xs, ys), d = _line(i, duration)
+    header = laspy.LasHeader(point_format=6, version="1.4")
+    header.scales = np.array([0.001, 0.001, 0.001])
+    header.offsets = np.array([np.floor(X0 - 1000), np.floor(Y0 - 1000), 0.0])
+    header.global_encoding.gps_time_type = laspy.header.GpsTimeType.STANDARD
+    header.add_crs(pyproj.CRS.from_epsg(32611))
+    with laspy.open(str(path), mode="w", header=header) as w:
+        for a in range(0, n, chunk):
+            m = min(chunk, n - a)
+            t = ts + (a + np.arange(m)) / RATE
+            phase = ((t - ts) * SCAN_HZ) % 1.0
+            ang = np.radians(HALF_FOV) * (4.0 * np.abs(phase - 0.5) - 1.0)
+            ys_t = ys + d * SPEED * (t - ts)
+            z = terrain(xs, ys_t)
+            for _ in range(3):   # ray / terrain intersection (fixed point)
+                x = xs + d * (ALT - z) * np.tan(ang)
+                z = terrain(x, ys_t)
+            z = z + rng.normal(0, 0.02, m)
+            rec = laspy.ScaleAwarePointRecord.zeros(m, header=header)
+            rec.x, rec.y, rec.z = x, ys_t, z
+            rec.gps_time = t
+            rec.intensity = np.clip(rng.normal(1200, 150, m) * (1 + 0.3 * np.cos(x / 40.0)), 0, 65535).astype(np.uint16)
+            rec.return_number = np.ones(m, np.uint8)
+            rec.number_of_returns = np.ones(m, np.uint8)
+            rec.classification = np.where(rng.random(m) < 0.7, 2, 1).astype(np.uint8)
+            rec.point_source_id = np.full(m, i + 1, np.uint16)
+            rec.scan_angle = np.round(np.degrees(-d * ang) / 0.006).astype(np.int16)
+            w.write_points(rec)
+
+
+def make_data(folder: Path, n: int, seed: int = 1):
+    folder.mkdir(parents=True, exist_ok=True)
+    duration = n / RATE
+    if not (folder / ".complete").exists():
+        write_trajectory(folder / "trajectory.csv", duration)
+        write_line(folder / "line1.laz", 0, n, duration, seed)
+        (folder / ".complete").write_text("1")
+    return folder
+
+
+def make_line2(folder: Path, n: int, seed: int = 1):
+    if not (folder / "line2.laz").exists():
+        write_line(folder / "line2.laz", 1, n, n / RATE, seed)
+
+
+def make_calibration(path):
+    from lidarcal.calibration import CalibrationResult
+
+    delta = np.array([0.05, -0.03, 0.08, np.radians(0.01), np.radians(-0.02), np.radians(0.015), 0.02, 1e-4])
+    CalibrationResult(delta=delta, covariance=np.eye(8) * 1e-8).save(path)
+
+
+UNC = {"gnss_h": 0.02, "gnss_v": 0.03, "roll": 1e-5, "pitch": 1e-5, "heading": 2e-5, "range": 0.02,
+       "scan_angle": 1e-5, "beam_divergence": 2.5e-4}
+
+
+# ------------------------------------------------------------------ one operation (child)
+def run_op(op: str, folder: Path, out: Path, chunk: int) -> dict:
+    import laspy
+
+    line = folder / "line1.laz"
+    tj = folder / "trajectory.csv"
+    info = {}
+    if op == "read":
+        las = laspy.read(str(line))
+        _ = np.asarray(las.x), np.asarray(las.y), np.asarray(las.z), np.asarray(las.gps_time)
+    elif op == "readwrite":
+        las = laspy.read(str(line))
+        las.write(str(out / "rw.laz"))
+    elif op in ("apply_whole", "apply"):
+        from lidarcal.calibration import CalibrationResult, apply_calibration
+        from lidarcal.io.las import read_las, write_las
+        from lidarcal.streaming import apply_calibration_file
+        from lidarcal.trajectory import read_trajectory
+
+        res = CalibrationResult.load(folder / "calibration.json")
+        traj = read_trajectory(tj, crs="EPSG:32611")
+        if op == "apply_whole":
+            s = read_las(line)
+            xyz, _ = apply_calibration(s, traj, res)
+            write_las(out / "apply.laz", s, xyz=xyz)
+        else:
+            apply_calibration_file(line, out / "apply.laz", traj, res, chunk_size=chunk)
+    elif op in ("intensity_whole", "intensity"):
+        from lidarcal.io.las import read_las
+        from lidarcal.trajectory import read_trajectory
+
+        traj = read_trajectory(tj, crs="EPSG:32611")
+        if op == "intensity_whole":
+            from lidarcal.radiometry import correct_by_source, write_corrected_strip
+
+            s = read_las(line)
+            r = correct_by_source(s, traj)
+            write_corrected_strip(out / "int.laz", s, r)
+        else:
+            from lidarcal.radiometry.streamed import correct_intensity_file
+
+            correct_intensity_file(line, out / "int.laz", traj, chunk_size=chunk)
+    elif op in ("raster_whole", "raster"):
+        from lidarcal.raster import GridSpec, make_dsm
+        if op == "raster_whole":
+            from lidarcal.io.las import read_las
+
+            s = read_las(line)
+            grid = GridSpec.from_points(s.xyz, 1.0, s.crs)
+            make_dsm(s.xyz, grid=grid, window_size=2).write(out / "dsm.tif")
+        else:
+            from lidarcal.raster_stream import dsm_files
+
+            dsm_files([line], out / "dsm.tif", resolution=1.0, window_size=2, chunk_size=chunk)
+    elif op == "geometry":
+        from lidarcal.streaming import geometry_file
+        from lidarcal.trajectory import read_trajectory
+
+        geometry_file(line, out / "geom.laz", read_trajectory(tj, crs="EPSG:32611"), chunk_size=chunk)
+    elif op == "tpu":
+        from lidarcal.streaming import tpu_stream_file
+
+        (out / "unc.json").write_text(json.dumps(UNC))
+        tpu_stream_file(line, out / "tpu.laz", tj, out / "unc.json", crs="EPSG:32611", chunk_size=chunk)
+    elif op == "calibrate":
+        from lidarcal.calibration import calibrate
+        from lidarcal.io.las import read_strips
+        from lidarcal.trajectory import read_trajectory
+
+        strips = read_strips([line, folder / "line2.laz"])
+        res = calibrate(strips, read_trajectory(tj, crs="EPSG:32611"))
+        info["sigma0"] = float(res.sigma0)
+    elif op == "read2":
+        for p in (line, folder / "line2.laz"):
+            las = laspy.read(str(p))
+            _ = np.asarray(las.x), np.asarray(las.y), np.asarray(las.z), np.asarray(las.gps_time)
+    else:
+        raise SystemExit(f"unknown operation {op}")
+    return info
+
+
+def measure(op: str, folder: Path, out: Path, chunk: int):
+    cmd = [sys.executable, __file__, "--child", op, "--dir", str(folder), "--out", str(out), "--chunk", str(chunk)]
+    t0 = time.perf_counter()
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=dict(os.environ))
+    _, status, ru = os.wait4(p.pid, 0)
+    dt = time.perf_counter() - t0
+    stdout, stderr = p.stdout.read().decode(), p.stderr.read().decode()
+    p.returncode = os.waitstatus_to_exitcode(status)
+    if p.returncode != 0:
+        return None, None, stderr.strip().splitlines()[-1] if stderr.strip() else f"exit {p.returncode}"
+    child = json.loads(stdout.strip().splitlines()[-1]) if stdout.strip() else {}
+    # the work alone: the child reports its own time after the imports
+    return child.get("seconds", dt), ru.ru_maxrss / 1024.0, None
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--sizes", default="1,4,16", help="millions of points, comma-separated (default 1,4,16)")
+    ap.add_argument("--ops", default="read,readwrite,apply_whole,apply,intensity_whole,intensity,"
+                                     "raster_whole,raster,geometry,tpu",
+                    help="operations (add calibrate, read2 for the calibration ratio)")
+    ap.add_argument("--chunk", type=int, default=1_000_000, help="points per chunk of the streamed runs")
+    ap.add_argument("--dir", default=None, help="data folder (default: a temporary one)")
+    ap.add_argument("--keep", action="store_true", help="keep the data folder")
+    ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--out", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--json", default=None, help="also write the results as JSON here")
+    args = ap.parse_args(argv)
+
+    if args.child:
+        # the import of the engine is not timed: the operation alone is
+        import laspy  # noqa: F401
+        import lidarcal.calibration  # noqa: F401
+        import lidarcal.streaming  # noqa: F401
+
+        t0 = time.perf_counter()
+        info = run_op(args.child, Path(args.dir), Path(args.out), args.chunk)
+        info["seconds"] = time.perf_counter() - t0
+        print(json.dumps(info))
+        return 0
+
+    sizes = [float(s) for s in args.sizes.split(",") if s]
+    ops = [o for o in args.ops.split(",") if o]
+    root = Path(args.dir) if args.dir else Path(tempfile.mkdtemp(prefix="lidarcal-scale-"))
+    results = []
+    print(f"chunk {args.chunk} points; data in {root}")
+    print(f"{'Mpts':>5s} {'operation':16s} {'seconds':>8s} {'peak MB':>8s} {'x readwrite':>11s} {'x read':>7s} {'B/pt':>6s}")
+    for size in sizes:
+        n = int(round(size * 1e6))
+        folder = make_data(root / f"{size:g}M", n)
+        if any(o in ("calibrate", "read2") for o in ops):
+            make_line2(folder, n)
+        make_calibration(folder / "calibration.json")
+        base = {}
+        with tempfile.TemporaryDirectory(dir=root) as out:
+            for op in ops:
+                sec, mb, err = measure(op, folder, Path(out), args.chunk)
+                if err:
+                    print(f"{size:5g} {op:16s} failed: {err}")
+                    continue
+                base[op] = sec
+                rw = base.get("readwrite")
+                rd = base.get("read2" if op == "calibrate" else "read")
+                print(f"{size:5g} {op:16s} {sec:8.2f} {mb:8.0f} "
+                      f"{(sec / rw) if rw else float('nan'):11.2f} {(sec / rd) if rd else float('nan'):7.2f} "
+                      f"{mb * 2**20 / n:6.0f}", flush=True)
+                results.append({"mpoints": size, "op": op, "seconds": sec, "peak_mb": mb,
+                                "x_readwrite": sec / rw if rw else None, "x_read": sec / rd if rd else None})
+    if args.json:
+        Path(args.json).write_text(json.dumps(results, indent=2) + "\n")
+    if not args.dir and not args.keep:
+        import shutil
+
+        shutil.rmtree(root, ignore_errors=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
