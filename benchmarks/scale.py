@@ -135,8 +135,8 @@ def make_calibration(path):
     CalibrationResult(delta=delta, covariance=np.eye(8) * 1e-8).save(path)
 
 
-UNC = {"gnss_h": 0.02, "gnss_v": 0.03, "roll": 1e-5, "pitch": 1e-5, "heading": 2e-5, "range": 0.02,
-       "scan_angle": 1e-5, "beam_divergence": 2.5e-4}
+UNC = {"sensor_x": 0.02, "sensor_y": 0.02, "sensor_z": 0.03, "roll": 1e-5, "pitch": 1e-5, "yaw": 2e-5,
+       "range": 0.02, "scan_angle": 1e-5, "beam_divergence": 2.5e-4}
 
 
 # ------------------------------------------------------------------ one operation (child)

@@ -8,7 +8,7 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
-from .common import add_trajectory, load_trajectory_for, progress_bar
+from .common import add_scale, add_trajectory, dask_client, load_trajectory_for, progress_bar
 
 log = logging.getLogger(__name__)
 
@@ -97,6 +97,7 @@ def register(sub) -> None:
                    help="also write NGA pre-computed covariance sets of the corrected points: the "
                         "calibration covariance propagated through Habib Eq. 13 (CovarianceSetID extra "
                         "dimension, set table in a VLR and a .covsets.json sidecar)")
+    add_scale(a)
     a.set_defaults(func=run_apply)
 
 
@@ -143,11 +144,28 @@ def run_calibrate(args) -> int:
 def run_apply(args) -> int:
     from ..calibration import CalibrationResult, apply_calibration
     from ..errors import InputError
-    from ..io.las import read_las, write_las
+    from ..io.las import read_las
 
     if Path(args.output).resolve() == Path(args.input).resolve():
         raise InputError("the output would overwrite the input; choose another output path")
     res = CalibrationResult.load(args.calibration)
+    if not args.covariance_sets:
+        # streamed: chunk by chunk, peak memory set by --chunk-size (docs/scale.md)
+        from ..io.chunked import open_chunks
+        from ..streaming import apply_calibration_file
+
+        with open_chunks(args.input) as src:
+            crs = src.crs
+        traj = load_trajectory_for(args, crs)
+        with dask_client(args) as client:
+            s = apply_calibration_file(args.input, args.output, traj, res, extra_dims=args.extra_dims,
+                                       trajectory_errors=args.trajectory_errors, chunk_size=args.chunk_size,
+                                       progress=None if args.no_progress else progress_bar("apply"),
+                                       dask=client)
+        mc = s["mean_correction"]
+        print(f"wrote {args.output}: {s['points']} points, mean correction "
+              f"({mc[0]:+.3f}, {mc[1]:+.3f}, {mc[2]:+.3f}) m")
+        return 0
     strip = read_las(args.input)
     traj = load_trajectory_for(args, strip.crs)
     xyz, corr, geom = apply_calibration(strip, traj, res, return_geometry=True,
@@ -156,15 +174,10 @@ def run_apply(args) -> int:
     if args.extra_dims:
         extra = {"corr_x": corr[:, 0].astype("f4"), "corr_y": corr[:, 1].astype("f4"),
                  "corr_z": corr[:, 2].astype("f4")}
-    if args.covariance_sets:
-        from ..csm import covariance_sets_for_calibration, write_with_sets
+    from ..csm import covariance_sets_for_calibration, write_with_sets
 
-        set_ids, sets = covariance_sets_for_calibration(
-            geom, res.covariance, metadata={"calibration": str(args.calibration)})
-        write_with_sets(args.output, strip, set_ids, sets, extra_dims=extra, xyz=xyz)
-        print(f"wrote {args.output}: {strip.n} points, {len(sets.ids)} covariance sets")
-        return 0
-    write_las(args.output, strip, xyz=xyz, extra_dims=extra)
-    print(f"wrote {args.output}: {strip.n} points, mean correction "
-          f"({corr[:, 0].mean():+.3f}, {corr[:, 1].mean():+.3f}, {corr[:, 2].mean():+.3f}) m")
+    set_ids, sets = covariance_sets_for_calibration(
+        geom, res.covariance, metadata={"calibration": str(args.calibration)})
+    write_with_sets(args.output, strip, set_ids, sets, extra_dims=extra, xyz=xyz)
+    print(f"wrote {args.output}: {strip.n} points, {len(sets.ids)} covariance sets")
     return 0

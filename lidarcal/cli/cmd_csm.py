@@ -1,7 +1,7 @@
 """``lidarcal tpu``: per-point total propagated uncertainty (NGA.SIG.0004 Appendix A, Eq. A-3)."""
 from __future__ import annotations
 
-from .common import add_trajectory, progress_bar
+from .common import add_scale, add_trajectory, dask_client, progress_bar
 
 
 def register(subparsers):
@@ -21,6 +21,7 @@ def register(subparsers):
                         "(CovarianceSetID dimension, VLR lidarcal/4009 and <output>.covsets.json)")
     p.add_argument("--set-step", type=float, default=0.05,
                    help="relative sigma step that separates covariance sets (default 0.05)")
+    add_scale(p)
     p.set_defaults(func=run)
 
 
@@ -28,8 +29,15 @@ def run(args) -> int:
     from ..csm.tpu import tpu_file
 
     progress = None if getattr(args, "no_progress", False) else progress_bar("tpu")
-    s = tpu_file(args.input, args.output, args.trajectory, args.uncertainty, crs=args.crs,
-                 covariance_sets=args.covariance_sets, rel_step=args.set_step, progress=progress)
+    if args.covariance_sets:     # the sets group every point's covariance: whole file
+        s = tpu_file(args.input, args.output, args.trajectory, args.uncertainty, crs=args.crs,
+                     covariance_sets=True, rel_step=args.set_step, progress=progress)
+    else:                        # streamed, chunk by chunk (docs/scale.md)
+        from ..streaming import tpu_stream_file
+
+        with dask_client(args) as client:
+            s = tpu_stream_file(args.input, args.output, args.trajectory, args.uncertainty, crs=args.crs,
+                                chunk_size=args.chunk_size, progress=progress, dask=client)
     extra = f", {s['covariance_sets']} covariance sets" if "covariance_sets" in s else ""
     print(f"{args.output}: {s['points']} points, median std Z {s['median_std_z']:.3f} m "
           f"(95%: {s['p95_std_z']:.3f} m), median horizontal {s['median_std_h']:.3f} m{extra}")

@@ -6,7 +6,7 @@ import json
 
 import numpy as np
 
-from .common import add_common, add_trajectory, load_trajectory_for
+from .common import add_common, add_scale, add_trajectory, dask_client, load_trajectory_for
 
 
 def register(sub) -> None:
@@ -24,6 +24,7 @@ def register(sub) -> None:
     g.add_argument("output", help="output LAS/LAZ (never the input)")
     add_trajectory(g)
     g.add_argument("--dt", type=float, default=0.5, help="half-width of the local trajectory line, s (default 0.5)")
+    add_scale(g)
     add_common(g)
     g.set_defaults(func=_geometry)
 
@@ -88,17 +89,16 @@ def _geometry(args) -> int:
     from pathlib import Path
 
     from ..errors import InputError
-    from ..io.las import read_las, write_las
-    from ..trajectory import strip_geometry
 
     if Path(args.input).resolve() == Path(args.output).resolve():
         raise InputError("the output must not be the input; inputs are never modified")
-    s = read_las(args.input)
-    traj = load_trajectory_for(args, s.crs)
-    g = strip_geometry(s, traj, dt=args.dt)
-    write_las(args.output, s, extra_dims={
-        "qr_x": g.x.astype(np.float32), "qr_z": g.z.astype(np.float32),
-        "qr_k": g.k.astype(np.float32), "qr_beta": g.beta.astype(np.float32),
-        "range": g.range.astype(np.float32)})
-    print(f"wrote {args.output}: {s.n} points, range {g.range.min():.1f}-{g.range.max():.1f} m")
+    from ..io.chunked import open_chunks
+    from ..streaming import geometry_file
+
+    with open_chunks(args.input) as src:
+        crs = src.crs
+    traj = load_trajectory_for(args, crs)
+    with dask_client(args) as client:
+        s = geometry_file(args.input, args.output, traj, dt=args.dt, chunk_size=args.chunk_size, dask=client)
+    print(f"wrote {args.output}: {s['points']} points, range {s['range_min']:.1f}-{s['range_max']:.1f} m")
     return 0

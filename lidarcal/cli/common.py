@@ -57,3 +57,26 @@ def load_trajectory_for(args, strip_crs=None):
     from ..trajectory import read_trajectory
 
     return read_trajectory(args.trajectory, crs=getattr(args, "crs", None) or strip_crs)
+
+
+def add_scale(parser) -> None:
+    """--chunk-size and --dask of the streamed products (docs/scale.md)."""
+    parser.add_argument("--chunk-size", type=int, default=1_000_000, metavar="N",
+                        help="points read, processed and written at a time (default 1000000, about "
+                             "150 MB); peak memory depends on it, not on the file size")
+    parser.add_argument("--dask", default=None, metavar="local[:N]|tcp://HOST:PORT",
+                        help="run the chunks as Dask tasks: local[:N] starts a LocalCluster of N worker "
+                             "processes, tcp://host:port uses a running scheduler (pip install "
+                             "'lidarcal[dask]')")
+
+
+def dask_client(args):
+    """A context manager yielding the Dask client of ``args.dask`` (None without --dask)."""
+    import contextlib
+
+    spec = getattr(args, "dask", None)
+    if not spec:
+        return contextlib.nullcontext(None)
+    from ..distributed import get_client
+
+    return get_client(spec)

@@ -264,6 +264,60 @@ class ChunkWriter:
     def write_record(self, rec) -> None:
         self._writer.write_points(rec)
         self.n += len(rec)
+        _keep_first_extra_stats(self._writer.header, self)
+
+
+def _scalar_eb_structs(header):
+    vlrs = header.vlrs.get("ExtraBytesVlr")
+    if not vlrs:
+        return []
+    return [s for s in vlrs[0].extra_bytes_structs if s.data_type != 0 and s.num_elements() == 1]
+
+
+def _keep_first_extra_stats(header, state) -> None:
+    """Make the extra-bytes min/max of a chunked write what one ``write_points`` call writes.
+
+    laspy (2.7) takes, for a scalar extra dimension, the value of the *first* point of each
+    ``write_points`` call as that call's min and max (``pts[..., 0]``) and combines calls;
+    the whole-file writer makes one call. So the statistics after the first chunk are kept
+    (only when the installed laspy behaves so: :func:`_laspy_first_point_stats`).
+    """
+    if not _laspy_first_point_stats():
+        return
+    structs = _scalar_eb_structs(header)
+    if not structs:
+        return
+    snap = getattr(state, "_eb_snapshot", None)
+    if snap is None:
+        state._eb_snapshot = [(bytes(s._min), bytes(s._max)) for s in structs]
+        return
+    import ctypes
+
+    for s, (mn, mx) in zip(structs, snap):
+        ctypes.memmove(s._min, mn, len(mn))
+        ctypes.memmove(s._max, mx, len(mx))
+
+
+_FIRST_POINT_STATS = None
+
+
+def _laspy_first_point_stats() -> bool:
+    """Whether laspy's writer takes a call's extra-bytes min/max from its first point (probe)."""
+    global _FIRST_POINT_STATS
+    if _FIRST_POINT_STATS is None:
+        import io
+
+        import laspy
+
+        h = laspy.LasHeader(point_format=6, version="1.4")
+        h.add_extra_dims([laspy.ExtraBytesParams("probe", np.float32)])
+        with laspy.LasWriter(io.BytesIO(), h, closefd=False) as w:
+            r = laspy.ScaleAwarePointRecord.zeros(2, header=w.header)
+            r["probe"] = np.array([5.0, 6.0], np.float32)
+            w.write_points(r)
+            s = _scalar_eb_structs(w.header)[0]
+            _FIRST_POINT_STATS = bool(s._raw_max()[0] == 5.0)
+    return _FIRST_POINT_STATS
 
 
 __all__ = ["ChunkSource", "ChunkWriter", "OffsetOverflow", "open_chunks", "stream_bounds", "chunk_strip",

@@ -1,0 +1,170 @@
+"""Streamed products and Dask (docs/scale.md): the streamed file is the whole-file one, byte for byte.
+
+Small chunk sizes (a few thousand points, not multiples of LAZ's 50 000-point chunks) exercise
+the chunk boundaries; the Dask tests start a LocalCluster of 2 worker processes.
+"""
+from __future__ import annotations
+
+import json
+import tracemalloc
+
+import numpy as np
+import pytest
+
+from lidarcal.calibration import CalibrationResult, apply_calibration
+from lidarcal.io.las import read_las, write_las
+from lidarcal.trajectory import read_trajectory, strip_geometry
+
+DELTA = np.array([0.05, -0.03, 0.08, np.radians(0.01), np.radians(-0.02), np.radians(0.015), 0.02, 1e-4])
+
+
+@pytest.fixture(scope="module")
+def setup(small_mission):
+    strip_path = small_mission.strip_paths[2]
+    s = read_las(strip_path)
+    traj = read_trajectory(small_mission.csv_path, crs=s.crs)
+    res = CalibrationResult(delta=DELTA, covariance=np.eye(8) * 1e-8)
+    return small_mission, strip_path, s, traj, res
+
+
+def _whole_apply(path, strip, traj, res, extra_dims):
+    xyz, corr = apply_calibration(strip, traj, res)
+    extra = None
+    if extra_dims:
+        extra = {"corr_x": corr[:, 0].astype("f4"), "corr_y": corr[:, 1].astype("f4"),
+                 "corr_z": corr[:, 2].astype("f4")}
+    write_las(path, strip, xyz=xyz, extra_dims=extra)
+    return corr
+
+
+@pytest.mark.parametrize("ext,chunk,extra_dims", [("laz", 7777, True), ("las", 20_000, False),
+                                                  ("laz", 10 ** 6, False)])
+def test_streamed_apply_is_the_whole_file_apply(setup, tmp_path, ext, chunk, extra_dims):
+    from lidarcal.streaming import apply_calibration_file
+
+    _, src, strip, traj, res = setup
+    corr = _whole_apply(tmp_path / f"whole.{ext}", strip, traj, res, extra_dims)
+    s = apply_calibration_file(src, tmp_path / f"stream.{ext}", traj, res, extra_dims=extra_dims, chunk_size=chunk)
+    assert (tmp_path / f"stream.{ext}").read_bytes() == (tmp_path / f"whole.{ext}").read_bytes()
+    assert s["points"] == strip.n
+    np.testing.assert_allclose(s["mean_correction"], corr.mean(axis=0), rtol=1e-9, atol=1e-12)
+    assert not list(tmp_path.glob(".*part*"))
+
+
+def test_streamed_apply_moves_the_offset_when_the_coordinates_overflow(setup, tmp_path):
+    """A correction that leaves the int32 range of the header offset: a first pass for the
+    bounds, then the offset write_las chooses (floor of the centre), every coordinate to half a
+    scale unit. (write_las itself writes wrong coordinates in this case: docs/scale.md.)"""
+    import laspy
+
+    from lidarcal.streaming import apply_calibration_file
+
+    _, src, strip, traj, _ = setup
+    big = CalibrationResult(delta=np.r_[2.5e6, DELTA[1:]], covariance=np.eye(8) * 1e-8)
+    xyz, _ = apply_calibration(strip, traj, big)
+    apply_calibration_file(src, tmp_path / "stream.laz", traj, big, chunk_size=9000)
+    out = laspy.read(str(tmp_path / "stream.laz"))
+    lo, hi = xyz.min(axis=0), xyz.max(axis=0)
+    np.testing.assert_array_equal(out.header.offsets, np.floor((lo + hi) / 2.0))
+    got = np.column_stack([np.asarray(out.x), np.asarray(out.y), np.asarray(out.z)])
+    assert np.abs(got - xyz).max() <= 0.0005 + 1e-9
+    np.testing.assert_array_equal(np.asarray(out.gps_time), strip.gps_time)
+
+
+def test_streamed_apply_peak_memory_follows_the_chunk(setup, tmp_path):
+    """numpy reports its buffers to tracemalloc: the streamed peak is a fraction of the whole-file one."""
+    from lidarcal.streaming import apply_calibration_file
+
+    _, src, _, traj, res = setup
+    tracemalloc.start()
+    s = read_las(src)
+    xyz, _ = apply_calibration(s, traj, res)
+    write_las(tmp_path / "whole.laz", s, xyz=xyz)
+    del s, xyz
+    whole = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    tracemalloc.start()
+    apply_calibration_file(src, tmp_path / "stream.laz", traj, res, chunk_size=5000)
+    streamed = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert streamed < whole / 4, (streamed, whole)
+
+
+def test_streamed_geometry_and_cli(setup, tmp_path):
+    from lidarcal.cli import main
+
+    m, src, strip, traj, _ = setup
+    g = strip_geometry(strip, traj)
+    write_las(tmp_path / "whole.laz", strip, extra_dims={
+        "qr_x": g.x.astype(np.float32), "qr_z": g.z.astype(np.float32), "qr_k": g.k.astype(np.float32),
+        "qr_beta": g.beta.astype(np.float32), "range": g.range.astype(np.float32)})
+    rc = main(["geometry", str(src), str(tmp_path / "cli.laz"), "-t", str(m.csv_path), "--chunk-size", "6000"])
+    assert rc == 0
+    assert (tmp_path / "cli.laz").read_bytes() == (tmp_path / "whole.laz").read_bytes()
+
+
+def test_streamed_tpu_is_tpu_file(setup, tmp_path):
+    from lidarcal.csm.tpu import tpu_file
+    from lidarcal.streaming import tpu_stream_file
+
+    m, src, _, _, _ = setup
+    unc = tmp_path / "unc.json"
+    unc.write_text(json.dumps({"sensor_x": 0.02, "sensor_y": 0.02, "sensor_z": 0.03, "roll": 1e-5,
+                               "pitch": 1e-5, "yaw": 2e-5, "range": 0.02, "scan_angle": 1e-5}))
+    a = tpu_file(src, tmp_path / "whole.laz", m.csv_path, unc)
+    b = tpu_stream_file(src, tmp_path / "stream.laz", m.csv_path, unc, chunk_size=11_111)
+    assert (tmp_path / "stream.laz").read_bytes() == (tmp_path / "whole.laz").read_bytes()
+    for k in ("points", "median_std_z", "p95_std_z", "median_std_h"):
+        assert a[k] == b[k]
+
+
+def test_cli_apply_streams(setup, tmp_path):
+    from lidarcal.cli import main
+
+    m, src, strip, traj, res = setup
+    res.save(tmp_path / "cal.json")
+    _whole_apply(tmp_path / "whole.laz", strip, traj, res, True)
+    rc = main(["apply", "--calibration", str(tmp_path / "cal.json"), "-t", str(m.csv_path), str(src),
+               str(tmp_path / "cli.laz"), "--extra-dims", "--chunk-size", "12345", "--no-progress"])
+    assert rc == 0
+    assert (tmp_path / "cli.laz").read_bytes() == (tmp_path / "whole.laz").read_bytes()
+    assert main(["apply", "--calibration", str(tmp_path / "cal.json"), "-t", str(m.csv_path), str(src),
+                 str(tmp_path / "x.laz"), "--dask", "nonsense"]) == 2
+    assert not (tmp_path / "x.laz").exists()
+
+
+def test_dask_local_cluster_equals_local_run(setup, tmp_path):
+    """2 worker processes: one task per chunk, and one task per file; the files are the local ones."""
+    pytest.importorskip("distributed")
+    from distributed import Client, LocalCluster
+
+    from lidarcal.distributed import map_files
+    from lidarcal.streaming import apply_calibration_file, apply_product
+
+    m, src, strip, traj, res = setup
+    _whole_apply(tmp_path / "whole.laz", strip, traj, res, True)
+    other = m.strip_paths[0]
+    apply_calibration_file(other, tmp_path / "other_local.laz", traj, res, extra_dims=True, chunk_size=10 ** 6)
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster, \
+            Client(cluster) as client:
+        apply_calibration_file(src, tmp_path / "dask_chunks.laz", traj, res, extra_dims=True, chunk_size=8000,
+                               dask=client)
+        out = map_files(client, [(src, tmp_path / "dask_file.laz"), (other, tmp_path / "other_dask.laz")],
+                        apply_product(res, extra_dims=True), traj, chunk_size=15_000)
+    whole = (tmp_path / "whole.laz").read_bytes()
+    assert (tmp_path / "dask_chunks.laz").read_bytes() == whole
+    assert (tmp_path / "dask_file.laz").read_bytes() == whole
+    assert (tmp_path / "other_dask.laz").read_bytes() == (tmp_path / "other_local.laz").read_bytes()
+    assert [o["points"] for o in out] == [strip.n, read_las(other).n]
+
+
+def test_dask_spec_parsing():
+    from lidarcal.distributed import parse_spec
+    from lidarcal.errors import InputError
+
+    assert parse_spec("local") == ("local", None)
+    assert parse_spec("local:3") == ("local", 3)
+    assert parse_spec("tcp://10.0.0.1:8786") == ("remote", "tcp://10.0.0.1:8786")
+    for bad in ("local:0", "local:x", "10.0.0.1:8786"):
+        with pytest.raises(InputError):
+            parse_spec(bad)
