@@ -168,3 +168,81 @@ def test_dask_spec_parsing():
     for bad in ("local:0", "local:x", "10.0.0.1:8786"):
         with pytest.raises(InputError):
             parse_spec(bad)
+
+
+# ------------------------------------------------------------------ intensity (halo normals)
+def _whole_intensity(path, src, traj, **options):
+    from lidarcal.radiometry import correct_by_source, write_corrected_strip
+
+    s = read_las(src)
+    r = correct_by_source(s, traj, **options)
+    write_corrected_strip(path, s, r)
+    return r
+
+
+def _merged(tmp_path, paths, order=None):
+    """One file holding several flight lines (point source ids), optionally reordered."""
+    import laspy
+
+    las = [laspy.read(str(p)) for p in paths]
+    h = las[0].header
+    out = laspy.LasData(h)
+    out.points = laspy.ScaleAwarePointRecord(np.concatenate([a.points.array for a in las]), h.point_format,
+                                             h.scales, h.offsets)
+    out.x = np.concatenate([a.x for a in las])
+    out.y = np.concatenate([a.y for a in las])
+    out.z = np.concatenate([a.z for a in las])
+    if order is not None:
+        out.points = out.points[order(len(out.points))]
+    p = tmp_path / "merged.laz"
+    out.write(str(p))
+    return p
+
+
+def test_streamed_intensity_is_the_whole_file_correction(setup, tmp_path):
+    from lidarcal.cli import main
+    from lidarcal.radiometry.streamed import correct_intensity_file
+
+    m, src, _, traj, _ = setup
+    r = _whole_intensity(tmp_path / "whole.laz", src, traj)
+    whole = (tmp_path / "whole.laz").read_bytes()
+    s = correct_intensity_file(src, tmp_path / "stream.laz", traj, chunk_size=7000)
+    assert s["streamed"] and s["points"] == r.range.size
+    assert (s["n_clipped"], s["n_no_normal"], s["normal_cell"]) == (r.n_clipped, r.n_no_normal, r.normal_cell)
+    assert (tmp_path / "stream.laz").read_bytes() == whole
+    assert main(["intensity", str(src), str(tmp_path / "cli.laz"), "-t", str(m.csv_path), "--chunk-size", "20000",
+                 "--no-progress"]) == 0
+    assert (tmp_path / "cli.laz").read_bytes() == whole
+    # a reference range that pushes the corrected values past 65535: the rescaling of Intensity
+    # (the 99.99th percentile) is found while streaming and the file written again with it
+    r = _whole_intensity(tmp_path / "whole100.laz", src, traj, reference_range=100.0)
+    assert r.u16_scale < 1.0
+    s = correct_intensity_file(src, tmp_path / "stream100.laz", traj, chunk_size=9000, reference_range=100.0)
+    assert s["u16_scale"] == r.u16_scale
+    assert (tmp_path / "stream100.laz").read_bytes() == (tmp_path / "whole100.laz").read_bytes()
+
+
+def test_streamed_intensity_several_flight_lines_and_unordered_points(small_mission, setup, tmp_path):
+    from lidarcal.radiometry.streamed import correct_intensity_file
+
+    _, _, _, traj, _ = setup
+    merged = _merged(tmp_path, small_mission.strip_paths[:2])
+    _whole_intensity(tmp_path / "whole.laz", merged, traj)
+    s = correct_intensity_file(merged, tmp_path / "stream.laz", traj, chunk_size=8000)
+    assert s["streamed"]
+    assert (tmp_path / "stream.laz").read_bytes() == (tmp_path / "whole.laz").read_bytes()
+    # shuffled points: the halo cannot hold the neighbourhoods; detected, whole-file fallback
+    shuffled = _merged(tmp_path, small_mission.strip_paths[:1], order=lambda n: np.random.default_rng(0).permutation(n))
+    _whole_intensity(tmp_path / "whole_s.laz", shuffled, traj)
+    s = correct_intensity_file(shuffled, tmp_path / "stream_s.laz", traj, chunk_size=8000)
+    assert not s["streamed"]
+    assert (tmp_path / "stream_s.laz").read_bytes() == (tmp_path / "whole_s.laz").read_bytes()
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 17, 1000, 12_345, 100_001])
+def test_percentile_from_the_top_values_is_numpys(n):
+    from lidarcal.radiometry.streamed import _quantile_from_top
+
+    v = (np.random.default_rng(n).random(n) * 70_000).astype(np.float32)
+    k = int(np.ceil(1e-4 * n)) + 2
+    assert _quantile_from_top(np.sort(v)[-k:], n) == float(np.quantile(v, 0.9999))

@@ -51,6 +51,9 @@ def register(sub) -> None:
     p.add_argument("--normal-cell", type=float, default=None, help="cell of the normal plane fit, m (default: auto)")
     p.add_argument("--evaluate", action="store_true",
                    help="also write OUTPUT_vmr.png (Habib Figure 5) and OUTPUT_radiometry.json (Table 5 per class)")
+    p.add_argument("--chunk-size", type=int, default=1_000_000, metavar="N",
+                   help="points read, corrected and written at a time (default 1000000); peak memory "
+                        "depends on it, not on the file size (docs/scale.md); --evaluate reads the whole file")
     p.set_defaults(func=cmd_intensity)
 
     r = sub.add_parser("raster", help="DSM / intensity / nDSM GeoTIFFs (writers.gdal conventions)")
@@ -95,6 +98,25 @@ def cmd_intensity(args) -> int:
     from ..io.las import read_las
     from ..radiometry import correct_by_source, write_corrected_strip
 
+    options = dict(visibility_km=args.visibility, wavelength_um=args.wavelength,
+                   temperature_c=args.temperature, pressure_kpa=args.pressure, humidity_pct=args.humidity,
+                   reference_range=args.reference_range, range_exponent=args.range_exponent,
+                   max_incidence_deg=args.max_incidence, prf=args.prf, prf_reference=args.prf_reference,
+                   normal_cell=args.normal_cell)
+    if not args.evaluate:
+        # streamed, chunk by chunk with a halo for the normals (docs/scale.md)
+        from ..io.chunked import open_chunks
+        from ..radiometry.streamed import correct_intensity_file
+
+        with open_chunks(args.input) as src:
+            crs = src.crs
+        traj = load_trajectory_for(args, crs)
+        s = correct_intensity_file(args.input, args.output, traj, chunk_size=args.chunk_size,
+                                   progress=None if args.no_progress else progress_bar("intensity"), **options)
+        print(f"{args.output}: {s['points']} points, R_ref = {s['reference_range']:.1f} m, "
+              f"extinction = {s['extinction'] * 1000:.4f} /km, {s['n_clipped']} incidence clipped, "
+              f"{s['n_no_normal']} without normal (range-only)")
+        return 0
     strip = read_las(args.input)
     traj = load_trajectory_for(args, strip.crs)
     res = correct_by_source(strip, traj, progress=None if args.no_progress else progress_bar("intensity"),

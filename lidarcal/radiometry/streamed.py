@@ -1,0 +1,390 @@
+"""``lidarcal intensity`` streamed: the file :func:`correct_by_source` + :func:`write_corrected_strip`
+write, chunk by chunk (Habib Eq. 35-36, conventions Section 5; docs/scale.md).
+
+The correction is point-wise except for three whole-cloud quantities, found by a first pass
+that reads only X, Y, Z and the point source id (LAZ layers skipped), per flight line
+(point source id, as :func:`lidarcal.radiometry.strips.correct_by_source` does):
+
+- the normal grid: minimum x, y, the cell of :func:`lidarcal.radiometry.normals.default_cell`
+  (from the same regular subsample) and the centre ``c0`` (the mean, summed in the order
+  numpy sums it, so every moment is the same number);
+- the Intensity rescaling ``u16_scale`` (99.99th percentile of the corrected values): the
+  top 0.01 % of the values are kept while streaming and the percentile interpolated as
+  ``np.quantile`` does; when it exceeds 65535 (the scale is not 1) the main pass runs again
+  with the scale known.
+
+Normals with a halo (:func:`lidarcal.radiometry.normals.grid_normals`: the plane of each
+cell's 3 x 3 block): the normals of chunk k are fitted on chunks k-1, k, k+1 of the same
+flight line, which holds every point of a block when the points are in time order (a cell
+is swept within a few scan lines). That is verified, not assumed: every chunk's cells are
+marked on a coarse bitmap and a chunk whose cells come within one super-cell of a chunk two
+or more chunks away (a flight line crossing itself, points sorted spatially, chunks shorter
+than the sweep of a cell) makes the run fall back to the whole-file path, with a warning.
+Each cell's moments are then summed over the same points in the same order as the
+whole-file ``np.bincount``, so the normals, and the file, are identical byte for byte
+(``tests/test_scale.py``).
+"""
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+from typing import Dict, Optional
+
+import numpy as np
+
+from ..errors import InputError
+from ..io.chunked import DEFAULT_CHUNK, ChunkWriter, OffsetOverflow, open_chunks
+from ..progress import check, tick
+from .normals import smallest_eigenvector
+from .strips import EXTRA_DIMS
+
+log = logging.getLogger(__name__)
+
+_EXTRA_DTYPES = {"intensity_corrected": "f4", "intensity_original": "u2", "incidence_angle": "f4",
+                 "range_m": "f4", "radiometric_flags": "u1"}
+_SAMPLE = 300_000          # default_cell's subsample (lidarcal.radiometry.normals.default_cell)
+_BITMAP_CELLS = 16_000_000  # at most this many super-cells in a locality bitmap (16 MB)
+_Q = 0.9999                # the percentile of correct_intensity's u16 scale
+
+
+class _NotLocal(Exception):
+    """The points are not local enough in file order for the chunk halo (module docstring)."""
+
+
+@dataclass
+class _Line:
+    """What the first pass finds of one flight line (point source id)."""
+
+    n: int = 0
+    lo: np.ndarray = field(default_factory=lambda: np.full(2, np.inf))
+    hi: np.ndarray = field(default_factory=lambda: np.full(2, -np.inf))
+    total: Optional[np.ndarray] = None     # sequential sum of x, y, z (numpy's order)
+    sample: list = field(default_factory=list)
+    cell: float = float("nan")
+    c0: Optional[np.ndarray] = None
+    width: int = 0
+    height: int = 0
+    # streaming state
+    top: Optional[np.ndarray] = None       # the largest corrected values (float32)
+    g: int = 1                             # super-cell of the locality bitmap, in cells
+    seen: Optional[np.ndarray] = None      # dilated super-cells of chunks <= k - 2
+    marks: list = field(default_factory=list)
+
+    def add(self, xyz):
+        self.n += xyz.shape[0]
+        self.lo = np.minimum(self.lo, xyz[:, :2].min(axis=0))
+        self.hi = np.maximum(self.hi, xyz[:, :2].max(axis=0))
+        rows = xyz if self.total is None else np.vstack([self.total[None, :], xyz])
+        self.total = np.add.reduce(rows, axis=0)
+
+
+def _default_cell_from_sample(sub, step, points_per_cell=4.0):
+    """:func:`lidarcal.radiometry.normals.default_cell` from its subsample ``xy[::step]``."""
+    m = sub.shape[0]
+    mn, mx = sub.min(axis=0), sub.max(axis=0)
+    span = np.maximum(mx - mn, 1e-6)
+    cell = max(float(np.sqrt(points_per_cell * span[0] * span[1] / max(m, 1))), 1e-3)
+    ij = np.floor((sub - mn) / cell).astype(np.int64)
+    w = int(ij[:, 0].max()) + 1
+    occupied = int(np.count_nonzero(np.bincount(ij[:, 1] * w + ij[:, 0])))
+    density = m / (occupied * cell * cell)
+    return float(np.sqrt(points_per_cell / (density * step)))
+
+
+def _source_ids(c):
+    psid = c.dims.get("point_source_id") if "point_source_id" in c.dims else None
+    return None if psid is None else np.asarray(psid)
+
+
+def _first_pass(path, chunk_size, normal_cell, points_per_cell=4.0):
+    """Per flight line: count, bounds, centre, cell (module docstring)."""
+    import laspy
+
+    sel = laspy.DecompressionSelection.XY_RETURNS_CHANNEL | laspy.DecompressionSelection.Z | \
+        laspy.DecompressionSelection.POINT_SOURCE_ID
+    lines: Dict[int, _Line] = {}
+    whole = _Line()          # the file as one flight line (the usual case), sampled on the way
+    with open_chunks(path, decompression_selection=sel) as src:
+        n_file = src.n
+        step = max(1, n_file // _SAMPLE)
+        for c in src.chunks(chunk_size):
+            ids = _source_ids(c)
+            if normal_cell is None:
+                whole.sample.append(c.xyz[(-c.first) % step::step, :2])
+            if ids is None or ids.min() == ids.max():
+                key = -1 if ids is None else int(ids[0])
+                lines.setdefault(key, _Line()).add(c.xyz)
+            else:
+                for sid in np.unique(ids):
+                    lines.setdefault(int(sid), _Line()).add(c.xyz[ids == sid])
+    one = len(lines) == 1
+    if one:      # correct_by_source: a single flight line is corrected as one strip
+        (line,) = lines.values()
+        line.sample = whole.sample
+        lines = {-1: line}
+    elif normal_cell is None:
+        whole.sample = []
+    if normal_cell is None and not one:
+        # the subsample of default_cell: every step-th point of each flight line
+        steps = {k: max(1, v.n // _SAMPLE) for k, v in lines.items()}
+        counts = {k: 0 for k in lines}
+        with open_chunks(path, decompression_selection=sel) as src:
+            for c in src.chunks(chunk_size):
+                ids = _source_ids(c)
+                for k, v in lines.items():
+                    xy = c.xyz[:, :2] if k == -1 else c.xyz[ids == k, :2]
+                    first = (-counts[k]) % steps[k]
+                    v.sample.append(xy[first::steps[k]])
+                    counts[k] += xy.shape[0]
+    if normal_cell is None:
+        for k, v in lines.items():
+            v.cell = _default_cell_from_sample(np.vstack(v.sample), max(1, v.n // _SAMPLE), points_per_cell)
+            v.sample = []
+    for v in lines.values():
+        if normal_cell is not None:
+            v.cell = float(normal_cell)
+        if not v.cell > 0:
+            raise InputError(f"normal cell size must be positive, got {v.cell}")
+        v.c0 = v.total / v.n
+        ij_hi = np.floor((v.hi - v.lo) / v.cell).astype(np.int64) + 1
+        v.width, v.height = int(ij_hi[0]) + 2, int(ij_hi[1]) + 2
+        v.g = max(1, int(math.ceil(math.sqrt(v.width * v.height / _BITMAP_CELLS))))
+        v.seen = np.zeros((v.height // v.g + 3, v.width // v.g + 3), bool)
+    return lines, n_file
+
+
+def _cells(xy, line):
+    ij = np.floor((xy - line.lo) / line.cell).astype(np.int64) + 1
+    return ij
+
+
+def _window_normals(xyz, line, first, count, min_points=5, max_rms=0.15, max_offset=0.25):
+    """Normals of ``xyz[first:first+count]`` from the cell moments of all of ``xyz`` (the
+    halo), as :func:`lidarcal.radiometry.normals.grid_normals` computes them (same sums,
+    same order)."""
+    w = line.width
+    ij = _cells(xyz[:, :2], line)
+    flat = ij[:, 1] * w + ij[:, 0]
+    # the halo actually needed: the points in the cells within one cell of the chunk's cells
+    own = np.unique(flat[first:first + count])
+    near = np.unique((own[:, None] + (np.array([-w, 0, w])[:, None] + np.array([-1, 0, 1])).ravel()).ravel())
+    pos = np.minimum(np.searchsorted(near, flat), near.size - 1)
+    keep = near[pos] == flat
+    first = int(np.count_nonzero(keep[:first]))
+    xyz, flat = xyz[keep], flat[keep]
+    uniq, inverse = np.unique(flat, return_inverse=True)
+    size = uniq.size
+    p = xyz - line.c0
+    px, py, pz = p[:, 0], p[:, 1], p[:, 2]
+    # moments as rows (cell, 10) plus a zero row for absent neighbours (adding 0.0 is exact)
+    M = np.zeros((size + 1, 10))
+    M[:size, 0] = np.bincount(inverse, minlength=size)
+    for j, v in enumerate((px, py, pz, px * px, px * py, px * pz, py * py, py * pz, pz * pz), start=1):
+        M[:size, j] = np.bincount(inverse, v, minlength=size)
+    S = np.zeros((size, 10))
+    for di in (-1, 0, 1):
+        for dj in (-1, 0, 1):
+            target = uniq + di * w + dj
+            idx = np.minimum(np.searchsorted(uniq, target), size - 1)
+            S += M[np.where(uniq[idx] == target, idx, size)]
+    S = S.T
+    cnt = S[0]
+    ok = cnt >= min_points
+    safe = np.where(ok, cnt, 1.0)
+    mx, my, mz = S[1] / safe, S[2] / safe, S[3] / safe
+    cov = (S[4] / safe - mx * mx, S[5] / safe - mx * my, S[6] / safe - mx * mz,
+           S[7] / safe - my * my, S[8] / safe - my * mz, S[9] / safe - mz * mz)
+    normal, lam = smallest_eigenvector(*cov)
+    collinear = ~(lam[1] > 1e-6 * np.maximum(lam[0], 1e-300))
+    rough = ~(np.sqrt(np.maximum(lam[2], 0.0)) <= max_rms)
+    bad = ~ok | collinear | rough | ~np.all(np.isfinite(normal), axis=1)
+    normal[bad] = np.nan
+    inv = inverse[first:first + count]
+    out = normal[inv]
+    d_cell = normal[:, 0] * mx + normal[:, 1] * my + normal[:, 2] * mz
+    offset = np.abs(np.einsum("ij,ij->i", p[first:first + count], out) - d_cell[inv])
+    out[~(offset <= max_offset)] = np.nan
+    return out
+
+
+def _mark(line, xy):
+    """The super-cells of a chunk, dilated by one (locality bitmap)."""
+    ij = _cells(xy, line) // line.g + 1
+    m = np.zeros_like(line.seen)
+    m[ij[:, 1], ij[:, 0]] = True
+    d = m.copy()
+    d[1:, :] |= m[:-1, :]
+    d[:-1, :] |= m[1:, :]
+    e = d.copy()
+    e[:, 1:] |= d[:, :-1]
+    e[:, :-1] |= d[:, 1:]
+    return m, e
+
+
+def _check_locality(line, xy):
+    """Mark the next chunk of the file (``xy``: its points of this flight line, maybe none);
+    :class:`_NotLocal` when they come near a chunk two or more chunks before."""
+    if len(line.marks) == 2:
+        old = line.marks.pop(0)
+        if old is not None:
+            line.seen |= old
+    if xy.shape[0] == 0:
+        line.marks.append(None)
+        return
+    m, dilated = _mark(line, xy)
+    if np.any(m & line.seen):
+        raise _NotLocal()
+    line.marks.append(dilated)
+
+
+def _quantile_from_top(top, n, q=_Q):
+    """``np.quantile(values, q)`` (linear) from the ``top`` largest of ``n`` values (sorted here)."""
+    top = np.sort(top)
+    k = top.size
+    virtual = (n - 1) * np.asarray(q, float)
+    prev = int(np.floor(virtual))
+    nxt = min(prev + 1, n - 1)
+    a, b = top[prev - (n - k)], top[nxt - (n - k)]
+    gamma = np.asarray(virtual - np.floor(virtual))
+    from numpy.lib.function_base import _lerp
+
+    return float(_lerp(np.asarray(a), np.asarray(b), gamma))
+
+
+def _keep_top(line, values, n_total):
+    k = int(math.ceil((1.0 - _Q) * n_total)) + 2
+    v = values if line.top is None else np.concatenate([line.top, values])
+    if v.size > k:
+        v = np.partition(v, v.size - k)[v.size - k:]
+    line.top = v
+
+
+def correct_intensity_file(in_path, out_path, trajectory, chunk_size: int = DEFAULT_CHUNK, progress=None,
+                           cancel=None, **options) -> dict:
+    """Stream ``in_path`` through the intensity correction into ``out_path`` (atomic).
+
+    ``options`` are those of :func:`lidarcal.radiometry.correction.correct_intensity`
+    (``prf`` a scalar). Returns ``{"points", "reference_range", "extinction", "n_clipped",
+    "n_no_normal", "u16_scale", "normal_cell", "streamed"}``; ``streamed`` is False when the
+    points were not local enough for the halo and the whole-file path ran instead.
+    """
+    if options.get("normals") is not None or np.ndim(options.get("prf")) > 0:
+        raise InputError("the streamed intensity correction takes a scalar --prf and fitted normals")
+    options = dict(options)
+    normal_cell = options.pop("normal_cell", None)
+    lines, n = _first_pass(in_path, chunk_size, normal_cell)
+    tick(progress, 0.1, "intensity: first pass")
+    try:
+        s = _main_pass(in_path, out_path, trajectory, chunk_size, lines, n, None, progress, cancel, options)
+        scale = min(_scale(v) for v in lines.values())
+        if scale != 1.0:
+            for v in lines.values():
+                v.top, v.marks = None, []
+                v.seen[:] = False
+            s = _main_pass(in_path, out_path, trajectory, chunk_size, lines, n, scale, progress, cancel, options)
+        s["u16_scale"] = scale
+        s["streamed"] = True
+        return s
+    except _NotLocal:
+        log.warning("intensity: %s is not in time order (a chunk meets a chunk two chunks away); the "
+                    "normals are fitted on the whole file instead (memory grows with the file)", in_path)
+        return _whole_file(in_path, out_path, trajectory, dict(options, normal_cell=normal_cell))
+
+
+def _scale(line):
+    top = _quantile_from_top(line.top, line.n)
+    return 1.0 if top <= 65535 else 65535.0 / top
+
+
+def _whole_file(in_path, out_path, trajectory, options):
+    from ..io.las import read_las
+    from .strips import correct_by_source, write_corrected_strip
+
+    strip = read_las(in_path)
+    res = correct_by_source(strip, trajectory, **options)
+    write_corrected_strip(out_path, strip, res)
+    return {"points": strip.n, "reference_range": res.reference_range, "extinction": res.extinction,
+            "n_clipped": res.n_clipped, "n_no_normal": res.n_no_normal, "u16_scale": res.u16_scale,
+            "normal_cell": res.normal_cell, "streamed": False}
+
+
+def _main_pass(in_path, out_path, trajectory, chunk_size, lines, n, scale, progress, cancel, options):
+    from .correction import correct_intensity
+
+    totals = {"n_clipped": 0, "n_no_normal": 0}
+    info = {}
+
+    def correct(part, line, xyz_win, first):
+        """The correction of the points ``part`` (a Strip) whose coordinates are
+        ``xyz_win[first:first + part.n]``."""
+        normals = _window_normals(xyz_win, line, first, part.n)
+        t = part.require_time()
+        inten = part.dims.get("intensity_original", part.dims.get("intensity"))
+        if inten is None:
+            raise InputError(f"{part.name or 'the point cloud'} has no Intensity dimension to correct")
+        r = correct_intensity(part.xyz, t, inten, trajectory, check_time=False, normals=normals,
+                              u16_scale=1.0 if scale is None else scale, **options)
+        info.update(reference_range=r.reference_range, extinction=r.extinction)
+        return r
+
+    def emit(w, c, window):
+        """Correct chunk ``c`` given the neighbouring chunks in ``window`` and write it."""
+        check(cancel)
+        t = c.require_time()
+        if hasattr(trajectory, "check_covers"):
+            trajectory.check_covers(t, f"points of {c.name or 'the strip'}", time_system=c.time_system)
+        ids = _source_ids(c)
+        keys = [-1] if -1 in lines else [int(k) for k in np.unique(ids)]
+        m = c.n
+        corrected = np.empty(m, np.float32)
+        u16 = np.empty(m, np.uint16)
+        rng = np.empty(m)
+        inc = np.empty(m)
+        flags = np.empty(m, np.uint8)
+        for k in keys:
+            line = lines[k]
+            sel = slice(None) if k == -1 else np.flatnonzero(ids == k)
+            parts = [x.xyz if k == -1 else x.xyz[_source_ids(x) == k] for x in window]
+            at = next(i for i, x in enumerate(window) if x is c)
+            before = sum(x.shape[0] for x in parts[:at])
+            xyz_win = np.vstack(parts)
+            part = c if k == -1 else c.subset(sel)
+            r = correct(part, line, xyz_win, before)
+            corrected[sel], u16[sel], rng[sel], inc[sel], flags[sel] = (r.corrected, r.intensity_u16, r.range,
+                                                                         r.incidence, r.flags)
+            totals["n_clipped"] += r.n_clipped
+            totals["n_no_normal"] += r.n_no_normal
+            if scale is None:
+                _keep_top(line, r.corrected, line.n)
+        orig = c.dims.get("intensity_original", c.dims.get("intensity"))
+        extra = {
+            "intensity_corrected": corrected,
+            "intensity_original": np.asarray(orig).astype(np.uint16),
+            "incidence_angle": np.degrees(inc).astype(np.float32),
+            "range_m": rng.astype(np.float32),
+            "radiometric_flags": flags,
+        }
+        w.write(c, dims={"intensity": u16}, extra=extra)
+        tick(progress, 0.1 + 0.9 * w.n / n, "intensity")
+
+    with open_chunks(in_path) as src:
+        try:
+            with ChunkWriter(out_path, src, _EXTRA_DTYPES) as w:
+                prev = cur = None
+                for c in src.chunks(chunk_size):
+                    ids = _source_ids(c)
+                    for k, line in lines.items():
+                        _check_locality(line, c.xyz[:, :2] if k == -1 else c.xyz[ids == k, :2])
+                    if cur is not None:
+                        emit(w, cur, [x for x in (prev, cur, c) if x is not None])
+                    prev, cur = cur, c
+                if cur is not None:
+                    emit(w, cur, [x for x in (prev, cur) if x is not None])
+        except OffsetOverflow:     # coordinates are not changed here
+            raise InputError(f"{in_path}: coordinates outside the header's range") from None
+    return {"points": n, **info, **totals,
+            "normal_cell": float(np.mean([v.cell for v in lines.values()]))}
+
+
+__all__ = ["correct_intensity_file", "EXTRA_DIMS"]
