@@ -246,3 +246,30 @@ def test_percentile_from_the_top_values_is_numpys(n):
     v = (np.random.default_rng(n).random(n) * 70_000).astype(np.float32)
     k = int(np.ceil(1e-4 * n)) + 2
     assert _quantile_from_top(np.sort(v)[-k:], n) == float(np.quantile(v, 0.9999))
+
+
+# ------------------------------------------------------------------ raster (bin mode)
+def test_streamed_rasters_are_the_whole_file_rasters(small_mission, tmp_path):
+    from lidarcal.cli import main
+    from lidarcal.raster import GridSpec, bin_points, make_dsm, make_intensity_raster, make_ndsm, read_geotiff
+
+    paths = small_mission.strip_paths[:2]
+    strips = [read_las(p) for p in paths]
+    xyz = np.vstack([s.xyz for s in strips])
+    inten = np.concatenate([np.asarray(s.dims["intensity"], float) for s in strips])
+    cls = np.concatenate([s.dims["classification"] for s in strips])
+    grid = GridSpec.from_points(xyz, 2.0, strips[0].crs)
+    bins = bin_points(xyz[:, 0], xyz[:, 1], grid)
+    want = {"dsm": make_dsm(xyz, grid=grid, window_size=2, bins=bins).array,
+            "int": make_intensity_raster(xyz, inten, grid=grid, window_size=2, bins=bins).array,
+            "ndsm": make_ndsm(xyz, grid=grid, ground_mask=(cls == 2) if np.any(cls == 2) else None,
+                              window_m=25.0, window_size=2, bins=bins).array}
+    rc = main(["raster", *map(str, paths), "--dsm", str(tmp_path / "dsm.tif"), "--intensity",
+               str(tmp_path / "int.tif"), "--ndsm", str(tmp_path / "ndsm.tif"), "--resolution", "2",
+               "--chunk-size", "7000"])
+    assert rc == 0
+    for name, arr in want.items():
+        got, g = read_geotiff(tmp_path / f"{name}.tif")
+        assert g.same_grid(grid)
+        np.testing.assert_array_equal(np.where(np.isfinite(arr), arr, -9999.0).astype(np.float32),
+                                      np.where(np.isfinite(got), got, -9999.0).astype(np.float32))

@@ -71,6 +71,9 @@ def register(sub) -> None:
     r.add_argument("--ground-window", type=float, default=25.0, help="ground filter window for --ndsm, m")
     r.add_argument("--nodata", type=float, default=-9999.0)
     r.add_argument("--crs", default=None, help="CRS when the LAS has none (e.g. EPSG:26910)")
+    r.add_argument("--chunk-size", type=int, default=1_000_000, metavar="N",
+                   help="points read at a time in bin mode (default 1000000): memory holds the grid and "
+                        "one chunk, not the points (docs/scale.md); --radius reads every point")
     r.set_defaults(func=cmd_raster)
 
     c = sub.add_parser("classify", help="Gaussian maximum-likelihood classification of a raster stack")
@@ -172,6 +175,23 @@ def cmd_raster(args) -> int:
 
     if not (args.dsm or args.intensity or args.ndsm):
         raise InputError("nothing to write: give --dsm, --intensity and/or --ndsm output paths")
+    if args.radius is None:
+        # bin mode, streamed: the grid's statistics and one chunk in memory (docs/scale.md)
+        from ..raster_stream import rasters_from_files
+
+        s = rasters_from_files(args.inputs, dsm=args.dsm, intensity=args.intensity, ndsm=args.ndsm,
+                               intensity_dim=args.intensity_dim, resolution=args.resolution,
+                               bounds=args.bounds, crs=args.crs, window_size=args.fill,
+                               ground_window=args.ground_window, nodata=args.nodata,
+                               chunk_size=args.chunk_size)
+        grid = s["grid"]
+        if args.dsm:
+            print(f"{args.dsm}: DSM {grid.width} x {grid.height} cells of {grid.resolution} m")
+        if args.intensity:
+            print(f"{args.intensity}: mean {s['intensity_dim']} per cell")
+        if args.ndsm:
+            print(f"{args.ndsm}: nDSM ({'LAS class 2' if s['ndsm_ground'] == 'class 2' else 'morphological ground filter'})")
+        return 0
     xyz, inten, inten_c, cls, crs = _load_points(args.inputs, args.crs)
     if args.bounds:
         grid = GridSpec.from_bounds(*args.bounds, args.resolution, crs)
