@@ -241,7 +241,7 @@ def main(argv=None) -> int:
     ap.add_argument("--ops", default="read,readwrite,apply_whole,apply,intensity_whole,intensity,"
                                      "raster_whole,raster,geometry,tpu",
                     help="operations (add calibrate, read2 for the calibration ratio)")
-    ap.add_argument("--chunk", type=int, default=1_000_000, help="points per chunk of the streamed runs")
+    ap.add_argument("--chunk", type=int, default=500_000, help="points per chunk of the streamed runs")
     ap.add_argument("--dir", default=None, help="data folder (default: a temporary one)")
     ap.add_argument("--keep", action="store_true", help="keep the data folder")
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)

@@ -130,6 +130,8 @@ def test_cli_apply_streams(setup, tmp_path):
     assert (tmp_path / "cli.laz").read_bytes() == (tmp_path / "whole.laz").read_bytes()
     assert main(["apply", "--calibration", str(tmp_path / "cal.json"), "-t", str(m.csv_path), str(src),
                  str(tmp_path / "x.laz"), "--dask", "nonsense"]) == 2
+    assert main(["apply", "--calibration", str(tmp_path / "cal.json"), "-t", str(m.csv_path), str(src),
+                 str(tmp_path / "x.laz"), "--chunk-size", "0"]) == 2
     assert not (tmp_path / "x.laz").exists()
 
 

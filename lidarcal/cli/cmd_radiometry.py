@@ -51,8 +51,8 @@ def register(sub) -> None:
     p.add_argument("--normal-cell", type=float, default=None, help="cell of the normal plane fit, m (default: auto)")
     p.add_argument("--evaluate", action="store_true",
                    help="also write OUTPUT_vmr.png (Habib Figure 5) and OUTPUT_radiometry.json (Table 5 per class)")
-    p.add_argument("--chunk-size", type=int, default=1_000_000, metavar="N",
-                   help="points read, corrected and written at a time (default 1000000); peak memory "
+    p.add_argument("--chunk-size", type=int, default=500_000, metavar="N",
+                   help="points read, corrected and written at a time (default 500000); peak memory "
                         "depends on it, not on the file size (docs/scale.md); --evaluate reads the whole file")
     p.set_defaults(func=cmd_intensity)
 
@@ -71,8 +71,8 @@ def register(sub) -> None:
     r.add_argument("--ground-window", type=float, default=25.0, help="ground filter window for --ndsm, m")
     r.add_argument("--nodata", type=float, default=-9999.0)
     r.add_argument("--crs", default=None, help="CRS when the LAS has none (e.g. EPSG:26910)")
-    r.add_argument("--chunk-size", type=int, default=1_000_000, metavar="N",
-                   help="points read at a time in bin mode (default 1000000): memory holds the grid and "
+    r.add_argument("--chunk-size", type=int, default=500_000, metavar="N",
+                   help="points read at a time in bin mode (default 500000): memory holds the grid and "
                         "one chunk, not the points (docs/scale.md); --radius reads every point")
     r.set_defaults(func=cmd_raster)
 

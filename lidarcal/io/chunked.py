@@ -32,8 +32,18 @@ from ..errors import InputError
 from .atomic import atomic_path
 from .las import LazyDims, Strip, _check_readable, _parse_crs, _raw_scan_angle, _time_system
 
-DEFAULT_CHUNK = 1_000_000
+DEFAULT_CHUNK = 500_000
 _LIMIT = 2 ** 31 - 2
+
+
+def _chunk(chunk_size) -> int:
+    try:
+        n = int(chunk_size)
+    except (TypeError, ValueError):
+        n = 0
+    if n < 1:
+        raise InputError(f"chunk size {chunk_size!r}: give a positive number of points (e.g. 500000)")
+    return n
 
 
 class OffsetOverflow(Exception):
@@ -80,7 +90,7 @@ class ChunkSource:
         """
         import laspy
 
-        chunk_size = max(1, int(chunk_size))
+        chunk_size = _chunk(chunk_size)
         first = 0
         try:
             for rec in self._reader.chunk_iterator(chunk_size):
@@ -108,7 +118,7 @@ class ChunkSource:
 
     def ranges(self, chunk_size: int = DEFAULT_CHUNK):
         """``(first, count)`` of every chunk of ``chunk_size`` points."""
-        chunk_size = max(1, int(chunk_size))
+        chunk_size = _chunk(chunk_size)
         return [(a, min(chunk_size, self.n - a)) for a in range(0, self.n, chunk_size)]
 
 
