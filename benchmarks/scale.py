@@ -210,7 +210,9 @@ def run_op(op: str, folder: Path, out: Path, chunk: int) -> dict:
 
         strips = read_strips([line, folder / "line2.laz"])
         res = calibrate(strips, read_trajectory(tj, crs="EPSG:32611"))
-        info["sigma0"] = float(res.sigma0)
+        info.update(sigma0=float(res.sigma0), iterations=int(res.iterations),
+                    tiles=int(sum(p["tiles"] for p in res.pairs)), pairs_used=int(sum(p["n_after"] for p in res.pairs)),
+                    timings={k: round(float(v), 2) for k, v in res.timings.items()})
     elif op == "read2":
         for p in (line, folder / "line2.laz"):
             las = laspy.read(str(p))
@@ -232,6 +234,7 @@ def measure(op: str, folder: Path, out: Path, chunk: int):
         return None, None, stderr.strip().splitlines()[-1] if stderr.strip() else f"exit {p.returncode}"
     child = json.loads(stdout.strip().splitlines()[-1]) if stdout.strip() else {}
     # the work alone: the child reports its own time after the imports
+    measure.info = child
     return child.get("seconds", dt), ru.ru_maxrss / 1024.0, None
 
 
@@ -286,8 +289,12 @@ def main(argv=None) -> int:
                 print(f"{size:5g} {op:16s} {sec:8.2f} {mb:8.0f} "
                       f"{(sec / rw) if rw else float('nan'):11.2f} {(sec / rd) if rd else float('nan'):7.2f} "
                       f"{mb * 2**20 / n:6.0f}", flush=True)
+                extra = {k: v for k, v in getattr(measure, "info", {}).items() if k != "seconds"}
+                if extra:
+                    print(f"{'':5s} {'':16s} {json.dumps(extra)}", flush=True)
                 results.append({"mpoints": size, "op": op, "seconds": sec, "peak_mb": mb,
-                                "x_readwrite": sec / rw if rw else None, "x_read": sec / rd if rd else None})
+                                "x_readwrite": sec / rw if rw else None, "x_read": sec / rd if rd else None,
+                                **{k: v for k, v in getattr(measure, "info", {}).items() if k != "seconds"}})
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=2) + "\n")
     if not args.dir and not args.keep:
