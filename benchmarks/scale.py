@@ -212,7 +212,7 @@ def run_op(op: str, folder: Path, out: Path, chunk: int) -> dict:
         res = calibrate(strips, read_trajectory(tj, crs="EPSG:32611"))
         info.update(sigma0=float(res.sigma0), iterations=int(res.iterations),
                     tiles=int(sum(p["tiles"] for p in res.pairs)), pairs_used=int(sum(p["n_after"] for p in res.pairs)),
-                    timings={k: round(float(v), 2) for k, v in res.timings.items()})
+                    timings={k: v for k, v in res.timings.items() if isinstance(v, (int, float))})
     elif op == "read2":
         for p in (line, folder / "line2.laz"):
             las = laspy.read(str(p))

@@ -275,3 +275,23 @@ def test_streamed_rasters_are_the_whole_file_rasters(small_mission, tmp_path):
         assert g.same_grid(grid)
         np.testing.assert_array_equal(np.where(np.isfinite(arr), arr, -9999.0).astype(np.float32),
                                       np.where(np.isfinite(got), got, -9999.0).astype(np.float32))
+
+
+def test_a_failed_stream_leaves_no_file(setup, tmp_path):
+    """The trajectory covers the first half of the strip only: the chunk past its end fails,
+    the half-written temporary file is removed and an existing output survives."""
+    from lidarcal.cli import main
+
+    m, src, strip, _, res = setup
+    res.save(tmp_path / "cal.json")
+    lines = m.csv_path.read_text().splitlines()
+    t_mid = float(np.median(strip.gps_time))
+    keep = [lines[0]] + [ln for ln in lines[1:] if float(ln.split(",")[0]) <= t_mid]
+    (tmp_path / "half.csv").write_text("\n".join(keep) + "\n")
+    out = tmp_path / "out.laz"
+    out.write_bytes(b"old")
+    rc = main(["apply", "--calibration", str(tmp_path / "cal.json"), "-t", str(tmp_path / "half.csv"), str(src),
+               str(out), "--chunk-size", "10000", "--no-progress"])
+    assert rc == 2
+    assert out.read_bytes() == b"old"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cal.json", "half.csv", "out.laz"]
