@@ -189,3 +189,19 @@ def map_files(client, pairs, product, trajectory, chunk_size: int = DEFAULT_CHUN
     futs = [client.submit(_file_task, str(Path(a).resolve()), str(Path(b).resolve()), prod_f, traj_f,
                           chunk_size, pure=False) for a, b in pairs]
     return client.gather(futs)
+
+
+def _call_task(func, in_path, out_path, trajectory, kwargs):
+    return func(in_path, out_path, trajectory, **kwargs)
+
+
+def run_files(client, func, pairs, trajectory, **kwargs) -> list:
+    """One Dask task per file for any streamed engine function of the form
+    ``func(in_path, out_path, trajectory, **kwargs)`` (e.g.
+    :func:`lidarcal.radiometry.streamed.correct_intensity_file`,
+    :func:`lidarcal.streaming.apply_calibration_file`); the trajectory is scattered once.
+    Returns the functions' results in the order of ``pairs``."""
+    traj_f = client.scatter(trajectory, broadcast=True, hash=False)
+    futs = [client.submit(_call_task, func, str(Path(a).resolve()), str(Path(b).resolve()), traj_f, kwargs,
+                          pure=False) for a, b in pairs]
+    return client.gather(futs)

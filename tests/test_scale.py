@@ -140,11 +140,13 @@ def test_dask_local_cluster_equals_local_run(setup, tmp_path):
     pytest.importorskip("distributed")
     from distributed import Client, LocalCluster
 
-    from lidarcal.distributed import map_files
+    from lidarcal.distributed import map_files, run_files
+    from lidarcal.radiometry.streamed import correct_intensity_file
     from lidarcal.streaming import apply_calibration_file, apply_product
 
     m, src, strip, traj, res = setup
     _whole_apply(tmp_path / "whole.laz", strip, traj, res, True)
+    _whole_intensity(tmp_path / "int_whole.laz", src, traj)
     other = m.strip_paths[0]
     apply_calibration_file(other, tmp_path / "other_local.laz", traj, res, extra_dims=True, chunk_size=10 ** 6)
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster, \
@@ -153,6 +155,10 @@ def test_dask_local_cluster_equals_local_run(setup, tmp_path):
                                dask=client)
         out = map_files(client, [(src, tmp_path / "dask_file.laz"), (other, tmp_path / "other_dask.laz")],
                         apply_product(res, extra_dims=True), traj, chunk_size=15_000)
+        (si,) = run_files(client, correct_intensity_file, [(src, tmp_path / "int_dask.laz")], traj,
+                          chunk_size=12_000)
+    assert si["streamed"]
+    assert (tmp_path / "int_dask.laz").read_bytes() == (tmp_path / "int_whole.laz").read_bytes()
     whole = (tmp_path / "whole.laz").read_bytes()
     assert (tmp_path / "dask_chunks.laz").read_bytes() == whole
     assert (tmp_path / "dask_file.laz").read_bytes() == whole
