@@ -146,7 +146,9 @@ def run_op(op: str, folder: Path, out: Path, chunk: int) -> dict:
     line = folder / "line1.laz"
     tj = folder / "trajectory.csv"
     info = {}
-    if op == "read":
+    if op == "noop":          # the imports alone: the CPU time the other operations subtract
+        pass
+    elif op == "read":
         las = laspy.read(str(line))
         _ = np.asarray(las.x), np.asarray(las.y), np.asarray(las.z), np.asarray(las.gps_time)
     elif op == "readwrite":
@@ -235,6 +237,7 @@ def measure(op: str, folder: Path, out: Path, chunk: int):
     child = json.loads(stdout.strip().splitlines()[-1]) if stdout.strip() else {}
     # the work alone: the child reports its own time after the imports
     measure.info = child
+    measure.cpu = ru.ru_utime + ru.ru_stime
     return child.get("seconds", dt), ru.ru_maxrss / 1024.0, None
 
 
@@ -269,7 +272,8 @@ def main(argv=None) -> int:
     root = Path(args.dir) if args.dir else Path(tempfile.mkdtemp(prefix="lidarcal-scale-"))
     results = []
     print(f"chunk {args.chunk} points; data in {root}")
-    print(f"{'Mpts':>5s} {'operation':16s} {'seconds':>8s} {'peak MB':>8s} {'x readwrite':>11s} {'x read':>7s} {'B/pt':>6s}")
+    print(f"{'Mpts':>5s} {'operation':16s} {'seconds':>8s} {'peak MB':>8s} {'x readwrite':>11s} {'x read':>7s} "
+          f"{'B/pt':>6s} {'CPU s':>7s} {'CPU x rw':>8s}")
     for size in sizes:
         n = int(round(size * 1e6))
         folder = make_data(root / f"{size:g}M", n)
@@ -277,23 +281,30 @@ def main(argv=None) -> int:
             make_line2(folder, n)
         make_calibration(folder / "calibration.json")
         base = {}
+        cpu = {}
         with tempfile.TemporaryDirectory(dir=root) as out:
+            measure("noop", folder, Path(out), args.chunk)
+            cpu0 = measure.cpu
             for op in ops:
                 sec, mb, err = measure(op, folder, Path(out), args.chunk)
                 if err:
                     print(f"{size:5g} {op:16s} failed: {err}")
                     continue
                 base[op] = sec
+                cpu[op] = max(measure.cpu - cpu0, 1e-9)
+                crw = cpu.get("readwrite")
                 rw = base.get("readwrite")
                 rd = base.get("read2" if op == "calibrate" else "read")
                 print(f"{size:5g} {op:16s} {sec:8.2f} {mb:8.0f} "
                       f"{(sec / rw) if rw else float('nan'):11.2f} {(sec / rd) if rd else float('nan'):7.2f} "
-                      f"{mb * 2**20 / n:6.0f}", flush=True)
+                      f"{mb * 2**20 / n:6.0f} {cpu[op]:7.2f} {(cpu[op] / crw) if crw else float('nan'):8.2f}",
+                      flush=True)
                 extra = {k: v for k, v in getattr(measure, "info", {}).items() if k != "seconds"}
                 if extra:
                     print(f"{'':5s} {'':16s} {json.dumps(extra)}", flush=True)
                 results.append({"mpoints": size, "op": op, "seconds": sec, "peak_mb": mb,
                                 "x_readwrite": sec / rw if rw else None, "x_read": sec / rd if rd else None,
+                                "cpu_s": cpu[op], "cpu_x_readwrite": cpu[op] / crw if crw else None,
                                 **{k: v for k, v in getattr(measure, "info", {}).items() if k != "seconds"}})
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=2) + "\n")
