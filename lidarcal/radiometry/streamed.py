@@ -159,12 +159,13 @@ def _cells(xy, line):
     return ij
 
 
-def _window_normals(xyz, line, first, count, min_points=5, max_rms=0.15, max_offset=0.25):
+def _window_normals(xyz, line, first, count, min_points=5, max_rms=0.15, max_offset=0.25, ij=None):
     """Normals of ``xyz[first:first+count]`` from the cell moments of all of ``xyz`` (the
     halo), as :func:`lidarcal.radiometry.normals.grid_normals` computes them (same sums,
     same order)."""
     w = line.width
-    ij = _cells(xyz[:, :2], line)
+    if ij is None:
+        ij = _cells(xyz[:, :2], line)
     flat = ij[:, 1] * w + ij[:, 0]
     # the halo actually needed: the points in the cells within one cell of the chunk's cells
     own = np.unique(flat[first:first + count])
@@ -208,9 +209,9 @@ def _window_normals(xyz, line, first, count, min_points=5, max_rms=0.15, max_off
     return out
 
 
-def _mark(line, xy):
-    """The super-cells of a chunk, dilated by one (locality bitmap)."""
-    ij = _cells(xy, line) // line.g + 1
+def _mark(line, ij):
+    """The super-cells of a chunk (its cells ``ij``), dilated by one (locality bitmap)."""
+    ij = ij // line.g + 1
     m = np.zeros_like(line.seen)
     m[ij[:, 1], ij[:, 0]] = True
     d = m.copy()
@@ -222,17 +223,17 @@ def _mark(line, xy):
     return m, e
 
 
-def _check_locality(line, xy):
-    """Mark the next chunk of the file (``xy``: its points of this flight line, maybe none);
+def _check_locality(line, ij):
+    """Mark the next chunk of the file (``ij``: the cells of its points of this line, maybe none);
     :class:`_NotLocal` when they come near a chunk two or more chunks before."""
     if len(line.marks) == 2:
         old = line.marks.pop(0)
         if old is not None:
             line.seen |= old
-    if xy.shape[0] == 0:
+    if ij.shape[0] == 0:
         line.marks.append(None)
         return
-    m, dilated = _mark(line, xy)
+    m, dilated = _mark(line, ij)
     if np.any(m & line.seen):
         raise _NotLocal()
     line.marks.append(dilated)
@@ -315,10 +316,12 @@ def _main_pass(in_path, out_path, trajectory, chunk_size, lines, n, scale, progr
     totals = {"n_clipped": 0, "n_no_normal": 0}
     info = {}
 
-    def correct(part, line, xyz_win, first):
+    cells = {}     # (id(chunk), line key) -> the cells of the chunk's points of that line
+
+    def correct(part, line, xyz_win, first, ij_win):
         """The correction of the points ``part`` (a Strip) whose coordinates are
         ``xyz_win[first:first + part.n]``."""
-        normals = _window_normals(xyz_win, line, first, part.n)
+        normals = _window_normals(xyz_win, line, first, part.n, ij=ij_win)
         t = part.require_time()
         inten = part.dims.get("intensity_original", part.dims.get("intensity"))
         if inten is None:
@@ -349,8 +352,9 @@ def _main_pass(in_path, out_path, trajectory, chunk_size, lines, n, scale, progr
             at = next(i for i, x in enumerate(window) if x is c)
             before = sum(x.shape[0] for x in parts[:at])
             xyz_win = np.vstack(parts)
+            ij_win = np.vstack([cells[(id(x), k)] for x in window])
             part = c if k == -1 else c.subset(sel)
-            r = correct(part, line, xyz_win, before)
+            r = correct(part, line, xyz_win, before, ij_win)
             corrected[sel], u16[sel], rng[sel], inc[sel], flags[sel] = (r.corrected, r.intensity_u16, r.range,
                                                                          r.incidence, r.flags)
             totals["n_clipped"] += r.n_clipped
@@ -375,9 +379,14 @@ def _main_pass(in_path, out_path, trajectory, chunk_size, lines, n, scale, progr
                 for c in src.chunks(chunk_size):
                     ids = _source_ids(c)
                     for k, line in lines.items():
-                        _check_locality(line, c.xyz[:, :2] if k == -1 else c.xyz[ids == k, :2])
+                        ij = _cells(c.xyz[:, :2] if k == -1 else c.xyz[ids == k, :2], line)
+                        cells[(id(c), k)] = ij
+                        _check_locality(line, ij)
                     if cur is not None:
                         emit(w, cur, [x for x in (prev, cur, c) if x is not None])
+                    if prev is not None:
+                        for k in lines:
+                            cells.pop((id(prev), k), None)
                     prev, cur = cur, c
                 if cur is not None:
                     emit(w, cur, [x for x in (prev, cur) if x is not None])
