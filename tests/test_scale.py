@@ -301,3 +301,19 @@ def test_a_failed_stream_leaves_no_file(setup, tmp_path):
     assert rc == 2
     assert out.read_bytes() == b"old"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["cal.json", "half.csv", "out.laz"]
+
+
+def test_streamed_apply_with_trajectory_errors(setup, tmp_path):
+    """--trajectory-errors (the strip's estimated GNSS/INS errors, interpolated in time) streams too."""
+    from lidarcal.streaming import apply_calibration_file
+
+    _, src, strip, traj, _ = setup
+    t0, t1 = float(strip.gps_time.min()), float(strip.gps_time.max())
+    nodes = 6
+    values = np.random.default_rng(3).normal(0, 1, (nodes, 6)) * [0.02, 0.02, 0.03, 2e-5, 2e-5, 4e-5]
+    res = CalibrationResult(delta=DELTA, covariance=np.eye(8) * 1e-8, trajectory_errors=[
+        {"t0": t0, "step": (t1 - t0) / (nodes - 1), "nodes": nodes, "values": values.tolist()}])
+    xyz, _ = apply_calibration(strip, traj, res, trajectory_errors=True)
+    write_las(tmp_path / "whole.laz", strip, xyz=xyz)
+    apply_calibration_file(src, tmp_path / "stream.laz", traj, res, trajectory_errors=True, chunk_size=13_000)
+    assert (tmp_path / "stream.laz").read_bytes() == (tmp_path / "whole.laz").read_bytes()
