@@ -21,7 +21,7 @@ from __future__ import annotations
 import concurrent.futures as cf
 import logging
 from dataclasses import dataclass, field
-from typing import Callable, Dict, Optional
+from typing import Callable, Dict
 
 import numpy as np
 
