@@ -3,7 +3,7 @@ and calibrate, whole-file (today's path) and streamed (docs/scale.md).
 
 Usage:
   python benchmarks/scale.py [--sizes 1,4,16] [--ops read,readwrite,apply,...] [--chunk 1000000]
-                             [--dir DIR] [--keep]
+                             [--whole-max 4] [--dir DIR] [--keep] [--json FILE]
 
 For each size (millions of points) a synthetic LAZ strip pair is written (two opposite flight
 lines over a smooth terrain, 200 kHz, point format 6, EPSG:32611; the trajectory as text):
@@ -248,6 +248,9 @@ def main(argv=None) -> int:
                                      "raster_whole,raster,geometry,tpu",
                     help="operations (add calibrate, read2 for the calibration ratio)")
     ap.add_argument("--chunk", type=int, default=500_000, help="points per chunk of the streamed runs")
+    ap.add_argument("--whole-max", type=float, default=4.0,
+                    help="run the whole-file operations (*_whole, calibrate) only up to this many million "
+                         "points (default 4: they need ~250-400 bytes a point)")
     ap.add_argument("--dir", default=None, help="data folder (default: a temporary one)")
     ap.add_argument("--keep", action="store_true", help="keep the data folder")
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
@@ -286,6 +289,9 @@ def main(argv=None) -> int:
             measure("noop", folder, Path(out), args.chunk)
             cpu0 = measure.cpu
             for op in ops:
+                if (op.endswith("_whole") or op == "calibrate") and size > args.whole_max:
+                    print(f"{size:5g} {op:16s} skipped (--whole-max {args.whole_max:g})")
+                    continue
                 sec, mb, err = measure(op, folder, Path(out), args.chunk)
                 if err:
                     print(f"{size:5g} {op:16s} failed: {err}")
