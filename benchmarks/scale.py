@@ -2,7 +2,7 @@
 and calibrate, whole-file (today's path) and streamed (docs/scale.md).
 
 Usage:
-  python benchmarks/scale.py [--sizes 1,4,16] [--ops read,readwrite,apply,...] [--chunk 1000000]
+  python benchmarks/scale.py [--sizes 1,4,16] [--ops read,readwrite,apply,...] [--chunk 500000]
                              [--whole-max 4] [--dir DIR] [--keep] [--json FILE]
 
 For each size (millions of points) a synthetic LAZ strip pair is written (two opposite flight
