@@ -63,7 +63,7 @@ def add_scale(parser) -> None:
     """--chunk-size and --dask of the streamed products (docs/scale.md)."""
     parser.add_argument("--chunk-size", type=int, default=500_000, metavar="N",
                         help="points read, processed and written at a time (default 500000, about "
-                             "100 MB); peak memory depends on it, not on the file size")
+                             "250 MB); peak memory depends on it, not on the file size")
     parser.add_argument("--dask", default=None, metavar="local[:N]|tcp://HOST:PORT",
                         help="run the chunks as Dask tasks: local[:N] starts a LocalCluster of N worker "
                              "processes, tcp://host:port uses a running scheduler (pip install "
