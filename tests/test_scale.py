@@ -207,7 +207,8 @@ def _merged(tmp_path, paths, order=None):
     return p
 
 
-def test_streamed_intensity_is_the_whole_file_correction(setup, tmp_path):
+def test_streamed_intensity_is_the_whole_file_correction(setup, tmp_path, monkeypatch):
+    import lidarcal.radiometry.streamed as streamed
     from lidarcal.cli import main
     from lidarcal.radiometry.streamed import correct_intensity_file
 
@@ -218,6 +219,10 @@ def test_streamed_intensity_is_the_whole_file_correction(setup, tmp_path):
     assert s["streamed"] and s["points"] == r.range.size
     assert (s["n_clipped"], s["n_no_normal"], s["normal_cell"]) == (r.n_clipped, r.n_no_normal, r.normal_cell)
     assert (tmp_path / "stream.laz").read_bytes() == whole
+    with monkeypatch.context() as mp:      # the sparse block sums (chunks spread over a large area)
+        mp.setattr(streamed, "_DENSE_CELLS", 0)
+        correct_intensity_file(src, tmp_path / "sparse.laz", traj, chunk_size=7000)
+    assert (tmp_path / "sparse.laz").read_bytes() == whole
     assert main(["intensity", str(src), str(tmp_path / "cli.laz"), "-t", str(m.csv_path), "--chunk-size", "20000",
                  "--no-progress"]) == 0
     assert (tmp_path / "cli.laz").read_bytes() == whole

@@ -163,33 +163,16 @@ def _window_normals(xyz, line, first, count, min_points=5, max_rms=0.15, max_off
     """Normals of ``xyz[first:first+count]`` from the cell moments of all of ``xyz`` (the
     halo), as :func:`lidarcal.radiometry.normals.grid_normals` computes them (same sums,
     same order)."""
-    w = line.width
     if ij is None:
         ij = _cells(xyz[:, :2], line)
-    flat = ij[:, 1] * w + ij[:, 0]
-    # the halo actually needed: the points in the cells within one cell of the chunk's cells
-    own = np.unique(flat[first:first + count])
-    near = np.unique((own[:, None] + (np.array([-w, 0, w])[:, None] + np.array([-1, 0, 1])).ravel()).ravel())
-    pos = np.minimum(np.searchsorted(near, flat), near.size - 1)
-    keep = near[pos] == flat
-    first = int(np.count_nonzero(keep[:first]))
-    xyz, flat = xyz[keep], flat[keep]
-    uniq, inverse = np.unique(flat, return_inverse=True)
-    size = uniq.size
-    p = xyz - line.c0
-    px, py, pz = p[:, 0], p[:, 1], p[:, 2]
-    # moments as rows (cell, 10) plus a zero row for absent neighbours (adding 0.0 is exact)
-    M = np.zeros((size + 1, 10))
-    M[:size, 0] = np.bincount(inverse, minlength=size)
-    for j, v in enumerate((px, py, pz, px * px, px * py, px * pz, py * py, py * pz, pz * pz), start=1):
-        M[:size, j] = np.bincount(inverse, v, minlength=size)
-    S = np.zeros((size, 10))
-    for di in (-1, 0, 1):
-        for dj in (-1, 0, 1):
-            target = uniq + di * w + dj
-            idx = np.minimum(np.searchsorted(uniq, target), size - 1)
-            S += M[np.where(uniq[idx] == target, idx, size)]
-    S = S.T
+    own = ij[first:first + count]
+    lo = own.min(axis=0) - 1
+    hi = own.max(axis=0) + 1
+    wl, hl = int(hi[0] - lo[0]) + 1, int(hi[1] - lo[1]) + 1
+    if _DENSE_CELLS > 0 and wl * hl <= max(_DENSE_CELLS, count):
+        S, inverse, p, first = _dense_block_sums(xyz, ij, first, count, line, lo, hi, wl, hl)
+    else:
+        S, inverse, p, first = _sparse_block_sums(xyz, ij, first, count, line)
     cnt = S[0]
     ok = cnt >= min_points
     safe = np.where(ok, cnt, 1.0)
@@ -207,6 +190,70 @@ def _window_normals(xyz, line, first, count, min_points=5, max_rms=0.15, max_off
     offset = np.abs(np.einsum("ij,ij->i", p[first:first + count], out) - d_cell[inv])
     out[~(offset <= max_offset)] = np.nan
     return out
+
+
+# a dense local grid over the chunk's bounding box up to this many cells (or one a point;
+# 160 bytes a cell), else the sorted sparse cells
+_DENSE_CELLS = 250_000
+
+
+def _moment_weights(p):
+    px, py, pz = p[:, 0], p[:, 1], p[:, 2]
+    return (px, py, pz, px * px, px * py, px * pz, py * py, py * pz, pz * pz)
+
+
+def _dense_block_sums(xyz, ij, first, count, line, lo, hi, wl, hl):
+    """Block sums (10, K) of the K occupied cells of the chunk's bounding box (plus one cell),
+    on a dense local grid: the moments per cell by ``np.bincount`` over the window's points
+    in the box (file order), the 3 x 3 block by shifted slices as ``grid_normals`` adds them."""
+    inside = np.all((ij >= lo) & (ij <= hi), axis=1)
+    first = int(np.count_nonzero(inside[:first]))
+    xyz, ij = xyz[inside], ij[inside]
+    local = (ij[:, 1] - lo[1]) * wl + (ij[:, 0] - lo[0])
+    size = wl * hl
+    p = xyz - line.c0
+    M = np.empty((10, size))
+    M[0] = np.bincount(local, minlength=size)
+    for j, v in enumerate(_moment_weights(p), start=1):
+        M[j] = np.bincount(local, v, minlength=size)
+    M = M.reshape(10, hl, wl)
+    B = np.zeros_like(M)
+    for di in (-1, 0, 1):
+        for dj in (-1, 0, 1):
+            B[:, 1:-1, 1:-1] += M[:, 1 + di:hl - 1 + di, 1 + dj:wl - 1 + dj]
+    B = B.reshape(10, size)
+    cells = np.flatnonzero(M[0].reshape(size) > 0)
+    lut = np.full(size, -1, dtype=np.int64)
+    lut[cells] = np.arange(cells.size)
+    return B[:, cells], lut[local], p, first
+
+
+def _sparse_block_sums(xyz, ij, first, count, line):
+    """:func:`_dense_block_sums` for a chunk spread over a large area: the cells within one
+    cell of the chunk's cells, found by sorting."""
+    w = line.width
+    flat = ij[:, 1] * w + ij[:, 0]
+    own = np.unique(flat[first:first + count])
+    near = np.unique((own[:, None] + (np.array([-w, 0, w])[:, None] + np.array([-1, 0, 1])).ravel()).ravel())
+    pos = np.minimum(np.searchsorted(near, flat), near.size - 1)
+    keep = near[pos] == flat
+    first = int(np.count_nonzero(keep[:first]))
+    xyz, flat = xyz[keep], flat[keep]
+    uniq, inverse = np.unique(flat, return_inverse=True)
+    size = uniq.size
+    p = xyz - line.c0
+    # moments as rows (cell, 10) plus a zero row for absent neighbours (adding 0.0 is exact)
+    M = np.zeros((size + 1, 10))
+    M[:size, 0] = np.bincount(inverse, minlength=size)
+    for j, v in enumerate(_moment_weights(p), start=1):
+        M[:size, j] = np.bincount(inverse, v, minlength=size)
+    S = np.zeros((size, 10))
+    for di in (-1, 0, 1):
+        for dj in (-1, 0, 1):
+            target = uniq + di * w + dj
+            idx = np.minimum(np.searchsorted(uniq, target), size - 1)
+            S += M[np.where(uniq[idx] == target, idx, size)]
+    return S.T, inverse, p, first
 
 
 def _mark(line, ij):
