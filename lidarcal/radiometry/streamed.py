@@ -21,8 +21,9 @@ marked on a coarse bitmap and a chunk whose cells come within one super-cell of 
 or more chunks away (a flight line crossing itself, points sorted spatially, chunks shorter
 than the sweep of a cell) makes the run fall back to the whole-file path, with a warning.
 Each cell's moments are then summed over the same points in the same order as the
-whole-file ``np.bincount``, so the normals, and the file, are identical byte for byte
-(``tests/test_scale.py``).
+whole-file ``np.bincount`` (on a dense local grid of the chunk's bounding box, or on its
+sorted cells when the chunk is spread over a large area), so the normals, and the file, are
+identical byte for byte (``tests/test_scale.py``).
 """
 from __future__ import annotations
 
