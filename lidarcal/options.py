@@ -119,6 +119,7 @@ RULES = {
     "cluster_seconds": _pos("s"),
     "sigma_control": _pos("m"),
     "workers": _count(1),
+    "chunk_size": _count(1, "at least one point per chunk"),
     "seed": _count(0, "a non-negative integer"),
     "min_visibility": _nonneg(),
     "max_condition": _pos(),

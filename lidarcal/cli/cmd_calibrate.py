@@ -8,8 +8,8 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
-from .common import (add_trajectory, check_crs, check_numbers, check_times, dropped_control, load_trajectory_for,
-                     progress_bar, run_files)
+from .common import (add_scale, add_trajectory, check_crs, check_numbers, check_times, dask_client,
+                     dropped_control, load_trajectory_for, progress_bar, run_files)
 
 log = logging.getLogger(__name__)
 
@@ -98,6 +98,7 @@ def register(sub) -> None:
                    help="also write NGA pre-computed covariance sets of the corrected points: the "
                         "calibration covariance propagated through Habib Eq. 13 (CovarianceSetID extra "
                         "dimension, set table in a VLR and a .covsets.json sidecar)")
+    add_scale(a)
     a.set_defaults(func=run_apply)
 
 
@@ -178,14 +179,32 @@ def run_calibrate(args) -> int:
 def run_apply(args) -> int:
     from ..calibration import CalibrationResult, apply_calibration
     from ..csm.precomputed import SIDECAR_SUFFIX
-    from ..io.las import read_las, write_las
+    from ..io.las import read_las
 
     rf = run_files(args, inputs=[("input", args.input), ("--calibration", args.calibration)],
                    outputs=[("output", args.output)]
                    + ([("covariance sets sidecar", str(args.output) + SIDECAR_SUFFIX)]
                       if args.covariance_sets else []))
     check_crs(args)
+    check_numbers(args, "chunk_size")
     res = CalibrationResult.load(args.calibration)
+    if not args.covariance_sets:
+        # streamed: chunk by chunk, peak memory set by --chunk-size (docs/scale.md)
+        from ..io.chunked import open_chunks
+        from ..streaming import apply_calibration_file
+
+        with open_chunks(args.input) as src:
+            crs = src.crs
+        traj = load_trajectory_for(args, crs)
+        with rf.transaction(), dask_client(args) as client:
+            s = apply_calibration_file(args.input, args.output, traj, res, extra_dims=args.extra_dims,
+                                       trajectory_errors=args.trajectory_errors, chunk_size=args.chunk_size,
+                                       progress=None if args.no_progress else progress_bar("apply"),
+                                       dask=client)
+        mc = s["mean_correction"]
+        print(f"wrote {args.output}: {s['points']} points, mean correction "
+              f"({mc[0]:+.3f}, {mc[1]:+.3f}, {mc[2]:+.3f}) m")
+        return 0
     strip = read_las(args.input)
     check_times([strip])
     traj = load_trajectory_for(args, strip.crs)
@@ -195,17 +214,11 @@ def run_apply(args) -> int:
     if args.extra_dims:
         extra = {"corr_x": corr[:, 0].astype("f4"), "corr_y": corr[:, 1].astype("f4"),
                  "corr_z": corr[:, 2].astype("f4")}
-    if args.covariance_sets:
-        from ..csm import covariance_sets_for_calibration, write_with_sets
+    from ..csm import covariance_sets_for_calibration, write_with_sets
 
-        set_ids, sets = covariance_sets_for_calibration(
-            geom, res.covariance, metadata={"calibration": str(args.calibration)})
-        with rf.transaction():
-            write_with_sets(args.output, strip, set_ids, sets, extra_dims=extra, xyz=xyz)
-        print(f"wrote {args.output}: {strip.n} points, {len(sets.ids)} covariance sets")
-        return 0
+    set_ids, sets = covariance_sets_for_calibration(
+        geom, res.covariance, metadata={"calibration": str(args.calibration)})
     with rf.transaction():
-        write_las(args.output, strip, xyz=xyz, extra_dims=extra)
-    print(f"wrote {args.output}: {strip.n} points, mean correction "
-          f"({corr[:, 0].mean():+.3f}, {corr[:, 1].mean():+.3f}, {corr[:, 2].mean():+.3f}) m")
+        write_with_sets(args.output, strip, set_ids, sets, extra_dims=extra, xyz=xyz)
+    print(f"wrote {args.output}: {strip.n} points, {len(sets.ids)} covariance sets")
     return 0

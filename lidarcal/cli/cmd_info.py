@@ -6,7 +6,8 @@ import json
 
 import numpy as np
 
-from .common import add_common, add_trajectory, check_crs, check_numbers, check_times, load_trajectory_for, run_files
+from .common import (add_common, add_scale, add_trajectory, check_crs, check_numbers, check_times, dask_client,
+                     load_trajectory_for, run_files)
 
 
 def register(sub) -> None:
@@ -24,6 +25,7 @@ def register(sub) -> None:
     g.add_argument("output", help="output LAS/LAZ (never the input)")
     add_trajectory(g)
     g.add_argument("--dt", type=float, default=0.5, help="half-width of the local trajectory line, s (default 0.5)")
+    add_scale(g)
     add_common(g)
     g.set_defaults(func=_geometry)
 
@@ -87,20 +89,16 @@ def _info(args) -> int:
 
 
 def _geometry(args) -> int:
-    from ..io.las import read_las, write_las
-    from ..trajectory import strip_geometry
+    from ..io.chunked import open_chunks
+    from ..streaming import geometry_file
 
     rf = run_files(args, inputs=[("input", args.input)], outputs=[("output", args.output)])
     check_crs(args)
-    check_numbers(args, "dt")
-    s = read_las(args.input)
-    check_times([s])
-    traj = load_trajectory_for(args, s.crs)
-    g = strip_geometry(s, traj, dt=args.dt)
-    with rf.transaction():
-        write_las(args.output, s, extra_dims={
-            "qr_x": g.x.astype(np.float32), "qr_z": g.z.astype(np.float32),
-            "qr_k": g.k.astype(np.float32), "qr_beta": g.beta.astype(np.float32),
-            "range": g.range.astype(np.float32)})
-    print(f"wrote {args.output}: {s.n} points, range {g.range.min():.1f}-{g.range.max():.1f} m")
+    check_numbers(args, "dt", "chunk_size")
+    with open_chunks(args.input) as src:
+        crs = src.crs
+    traj = load_trajectory_for(args, crs)
+    with rf.transaction(), dask_client(args) as client:
+        s = geometry_file(args.input, args.output, traj, dt=args.dt, chunk_size=args.chunk_size, dask=client)
+    print(f"wrote {args.output}: {s['points']} points, range {s['range_min']:.1f}-{s['range_max']:.1f} m")
     return 0

@@ -56,6 +56,9 @@ def register(sub) -> None:
     p.add_argument("--normal-cell", type=float, default=None, help="cell of the normal plane fit, m (default: auto)")
     p.add_argument("--evaluate", action="store_true",
                    help="also write OUTPUT_vmr.png (Habib Figure 5) and OUTPUT_radiometry.json (Table 5 per class)")
+    p.add_argument("--chunk-size", type=int, default=500_000, metavar="N",
+                   help="points read, corrected and written at a time (default 500000); peak memory "
+                        "depends on it, not on the file size (docs/scale.md); --evaluate reads the whole file")
     p.set_defaults(func=cmd_intensity)
 
     r = sub.add_parser("raster", help="DSM / intensity / nDSM GeoTIFFs (writers.gdal conventions)")
@@ -73,6 +76,9 @@ def register(sub) -> None:
     r.add_argument("--ground-window", type=float, default=25.0, help="ground filter window for --ndsm, m")
     r.add_argument("--nodata", type=float, default=-9999.0)
     r.add_argument("--crs", default=None, help="CRS when the LAS has none (e.g. EPSG:26910)")
+    r.add_argument("--chunk-size", type=int, default=500_000, metavar="N",
+                   help="points read at a time in bin mode (default 500000): memory holds the grid and "
+                        "one chunk, not the points (docs/scale.md); --radius reads every point")
     r.set_defaults(func=cmd_raster)
 
     c = sub.add_parser("classify", help="Gaussian maximum-likelihood classification of a raster stack")
@@ -106,7 +112,29 @@ def cmd_intensity(args) -> int:
     rf = run_files(args, inputs=[("input", args.input)], outputs=[("output", args.output)] + extra_out)
     check_crs(args)
     check_numbers(args, "visibility", "temperature", "pressure", "humidity", "wavelength", "reference_range",
-                  "range_exponent", "max_incidence", "prf", "prf_reference", "normal_cell")
+                  "range_exponent", "max_incidence", "prf", "prf_reference", "normal_cell",
+                  "chunk_size")
+    options = dict(visibility_km=args.visibility, wavelength_um=args.wavelength,
+                   temperature_c=args.temperature, pressure_kpa=args.pressure, humidity_pct=args.humidity,
+                   reference_range=args.reference_range, range_exponent=args.range_exponent,
+                   max_incidence_deg=args.max_incidence, prf=args.prf, prf_reference=args.prf_reference,
+                   normal_cell=args.normal_cell)
+    if not args.evaluate:
+        # streamed, chunk by chunk with a halo for the normals (docs/scale.md)
+        from ..io.chunked import open_chunks
+        from ..radiometry.streamed import correct_intensity_file
+
+        with open_chunks(args.input) as src:
+            crs = src.crs
+        traj = load_trajectory_for(args, crs)
+        with rf.transaction():
+            s = correct_intensity_file(args.input, args.output, traj, chunk_size=args.chunk_size,
+                                       progress=None if args.no_progress else progress_bar("intensity"),
+                                       **options)
+        print(f"{args.output}: {s['points']} points, R_ref = {s['reference_range']:.1f} m, "
+              f"extinction = {s['extinction'] * 1000:.4f} /km, {s['n_clipped']} incidence clipped, "
+              f"{s['n_no_normal']} without normal (range-only)")
+        return 0
     strip = read_las(args.input)
     traj = load_trajectory_for(args, strip.crs)
     with rf.transaction():
@@ -171,7 +199,7 @@ def cmd_raster(args) -> int:
     rf = run_files(lists=[("input", args.inputs)],
                    outputs=[("--dsm", args.dsm), ("--intensity", args.intensity), ("--ndsm", args.ndsm)])
     check_crs(args)
-    check_numbers(args, "resolution", "fill", "radius", "ground_window", "nodata")
+    check_numbers(args, "resolution", "fill", "radius", "ground_window", "nodata", "chunk_size")
     if args.bounds:
         from ..options import check
 
@@ -182,6 +210,24 @@ def cmd_raster(args) -> int:
                              "MAXX > MINX and MAXY > MINY")
     if args.intensity_dim is not None and not args.intensity:
         raise InputError("--intensity-dim needs --intensity (the intensity raster to write)")
+    if args.radius is None:
+        # bin mode, streamed: the grid's statistics and one chunk in memory (docs/scale.md)
+        from ..raster_stream import rasters_from_files
+
+        with rf.transaction():
+            s = rasters_from_files(args.inputs, dsm=args.dsm, intensity=args.intensity, ndsm=args.ndsm,
+                                   intensity_dim=args.intensity_dim, resolution=args.resolution,
+                                   bounds=args.bounds, crs=args.crs, window_size=args.fill,
+                                   ground_window=args.ground_window, nodata=args.nodata,
+                                   chunk_size=args.chunk_size)
+        grid = s["grid"]
+        if args.dsm:
+            print(f"{args.dsm}: DSM {grid.width} x {grid.height} cells of {grid.resolution} m")
+        if args.intensity:
+            print(f"{args.intensity}: mean {s['intensity_dim']} per cell")
+        if args.ndsm:
+            print(f"{args.ndsm}: nDSM ({'LAS class 2' if s['ndsm_ground'] == 'class 2' else 'morphological ground filter'})")
+        return 0
     xyz, inten, inten_c, cls, crs = _load_points(args.inputs, args.crs)
     with rf.transaction():
         _raster(args, xyz, inten, inten_c, cls, crs)

@@ -171,3 +171,26 @@ class reading:
             raise InputError(f"{self.what} {', '.join(self.paths)} could not be read ({str(exc).strip()}); check "
                              "that the file is complete and really a GeoTIFF") from None
         return False
+
+
+def add_scale(parser) -> None:
+    """--chunk-size and --dask of the streamed products (docs/scale.md)."""
+    parser.add_argument("--chunk-size", type=int, default=500_000, metavar="N",
+                        help="points read, processed and written at a time (default 500000, about "
+                             "250 MB); peak memory depends on it, not on the file size")
+    parser.add_argument("--dask", default=None, metavar="local[:N]|tcp://HOST:PORT",
+                        help="run the chunks as Dask tasks: local[:N] starts a LocalCluster of N worker "
+                             "processes, tcp://host:port uses a running scheduler (pip install "
+                             "'lidarcal[dask]')")
+
+
+def dask_client(args):
+    """A context manager yielding the Dask client of ``args.dask`` (None without --dask)."""
+    import contextlib
+
+    spec = getattr(args, "dask", None)
+    if not spec:
+        return contextlib.nullcontext(None)
+    from ..distributed import get_client
+
+    return get_client(spec)
