@@ -5,7 +5,7 @@ thread each); ``--dask tcp://host:port`` connects to a running scheduler
 (:func:`get_client`). Dask is an optional dependency (``pip install lidarcal[dask]``).
 
 Per-file products (:mod:`lidarcal.streaming`) run one task per chunk of a file
-(:func:`map_file_dask`) or per file (:func:`map_files`): the trajectory and the product's
+(:func:`map_file_dask`) or per file (:func:`lidarcal.streaming.map_files`): the trajectory and the product's
 parameters are scattered to every worker once (``client.scatter(..., broadcast=True)``); a
 chunk task opens the file, seeks to its first point (LAZ: through the chunk table), computes
 the output point record and returns its raw array; the client writes the records in file
@@ -25,6 +25,13 @@ import numpy as np
 from .errors import InputError
 from .io.chunked import DEFAULT_CHUNK, ChunkWriter, OffsetOverflow, open_chunks, output_header, output_record
 from .progress import check, tick
+
+
+def merge_stats(acc: dict, s: dict) -> dict:
+    """Append each per-chunk statistic of ``s`` to its list in ``acc`` (in chunk order)."""
+    for k, v in (s or {}).items():
+        acc.setdefault(k, []).append(v)
+    return acc
 
 log = logging.getLogger(__name__)
 
@@ -112,7 +119,7 @@ def map_file_dask(client, in_path, out_path, product, trajectory, chunk_size: in
                   progress=None, cancel=None, window: int = None, trajectory_future=None) -> dict:
     """:func:`lidarcal.streaming.map_file` with one Dask task per chunk (module docstring).
 
-    ``trajectory_future``: the trajectory already scattered (by :func:`map_files`), else it is
+    ``trajectory_future``: the trajectory already scattered (by :func:`lidarcal.streaming.map_files`), else it is
     scattered here, once. Returns the same summary as the local stream.
     """
     in_path = str(Path(in_path).resolve())
@@ -139,7 +146,6 @@ def _map_dask(client, in_path, out_path, product, prod_f, traj_f, chunk_size, pr
               offsets):
     import laspy
 
-    from .streaming import _merge_stats
 
     stats: dict = {}
     with open_chunks(in_path) as src:
@@ -169,26 +175,9 @@ def _map_dask(client, in_path, out_path, product, prod_f, traj_f, chunk_size, pr
                     submit()
                 w.write_record(laspy.ScaleAwarePointRecord(arr, h.point_format, scales=h.scales,
                                                            offsets=h.offsets))
-                _merge_stats(stats, st)
+                merge_stats(stats, st)
                 tick(progress, w.n / n, product.name)
     return {"points": n, "stats": stats}
-
-
-def _file_task(in_path, out_path, product, trajectory, chunk_size):
-    from .streaming import map_file
-
-    return map_file(in_path, out_path, product, trajectory, chunk_size=chunk_size, pipeline=False)
-
-
-def map_files(client, pairs, product, trajectory, chunk_size: int = DEFAULT_CHUNK) -> list:
-    """One Dask task per file: ``pairs`` of (input, output) paths streamed through ``product``
-    on the workers (each writes its own output; paths must be visible to every worker). The
-    trajectory is scattered once. Returns the summaries in the order of ``pairs``."""
-    traj_f = client.scatter(trajectory, broadcast=True, hash=False)
-    prod_f = client.scatter(product, broadcast=True, hash=False)
-    futs = [client.submit(_file_task, str(Path(a).resolve()), str(Path(b).resolve()), prod_f, traj_f,
-                          chunk_size, pure=False) for a, b in pairs]
-    return client.gather(futs)
 
 
 def _call_task(func, in_path, out_path, trajectory, kwargs):

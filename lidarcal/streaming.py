@@ -5,9 +5,9 @@ trajectory: :class:`Product` holds a module-level function ``func(chunk, traject
 returning ``(xyz or None, dims or None, extra or None)`` and the dtypes of the extra-bytes
 dimensions it adds. :func:`map_file` streams a file through it with
 :mod:`lidarcal.io.chunked` (peak memory ~ chunk size x bytes per point, whatever the file
-size); :func:`lidarcal.distributed.map_files` runs the same products as Dask tasks.
+size); :func:`map_files` runs the same products as Dask tasks.
 
-Every product here is point-wise (Habib Eq. 13, conventions Section 1, NGA Eq. A-3 depend on
+Every product here is point-wise (Habib Eq. 13, docs/conventions.md Section 1, NGA Eq. A-3 depend on
 one point, its time and the trajectory only), so the streamed output is the whole-file
 output byte for byte (``tests/test_scale.py``). Whole-file steps stay on the whole-file
 path: NGA pre-computed covariance sets (they group all the points' covariances).
@@ -21,10 +21,12 @@ from __future__ import annotations
 import concurrent.futures as cf
 import logging
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Callable, Dict
 
 import numpy as np
 
+from .distributed import merge_stats
 from .io.chunked import DEFAULT_CHUNK, ChunkWriter, OffsetOverflow, open_chunks, stream_bounds
 from .progress import check, tick
 
@@ -104,7 +106,7 @@ def apply_product(result, extra_dims=False, trajectory_errors=False, workers=2) 
 
 
 def geometry_product(dt=0.5) -> Product:
-    """Per-point x, z, k, beta, range (conventions Section 1) as a streamed product."""
+    """Per-point x, z, k, beta, range (docs/conventions.md Section 1) as a streamed product."""
     return Product("geometry", _geometry_kernel, dict(dt=dt), dict(GEOMETRY_DTYPES))
 
 
@@ -118,15 +120,6 @@ def tpu_product(unc, dtype="float32") -> Product:
 
 
 # ------------------------------------------------------------------ the local stream
-def _merge_stats(acc: dict, s: dict) -> dict:
-    for k, v in (s or {}).items():
-        if k not in acc:
-            acc[k] = [v]
-        else:
-            acc[k].append(v)
-    return acc
-
-
 def map_file(in_path, out_path, product: Product, trajectory, chunk_size: int = DEFAULT_CHUNK,
              progress=None, cancel=None, pipeline: bool = True) -> dict:
     """Stream ``in_path`` through ``product`` into ``out_path`` (atomic); returns a summary.
@@ -160,7 +153,7 @@ def _map_file(in_path, out_path, product, trajectory, chunk_size, progress, canc
                     check(cancel)
                     rec, st = compute(c)
                     w.write_record(rec)
-                    _merge_stats(stats, st)
+                    merge_stats(stats, st)
                     tick(progress, w.n / n, product.name)
             else:
                 with cf.ThreadPoolExecutor(max_workers=2) as ex:
@@ -176,7 +169,7 @@ def _map_file(in_path, out_path, product, trajectory, chunk_size, progress, canc
                         if pending_write is not None:
                             pending_write.result()
                         pending_write = ex.submit(w.write_record, rec)
-                        _merge_stats(stats, st)
+                        merge_stats(stats, st)
                         tick(progress, (w.n + len(rec)) / n, product.name)
                     if pending_write is not None:
                         pending_write.result()
@@ -243,3 +236,18 @@ def _run(in_path, out_path, prod, trajectory, chunk_size, progress, cancel, dask
                              progress=progress, cancel=cancel)
     return map_file(in_path, out_path, prod, trajectory, chunk_size=chunk_size, progress=progress,
                     cancel=cancel)
+
+
+def _file_task(in_path, out_path, product, trajectory, chunk_size):
+    return map_file(in_path, out_path, product, trajectory, chunk_size=chunk_size, pipeline=False)
+
+
+def map_files(client, pairs, product, trajectory, chunk_size: int = DEFAULT_CHUNK) -> list:
+    """One Dask task per file: ``pairs`` of (input, output) paths streamed through ``product``
+    on the workers (each writes its own output; paths must be visible to every worker). The
+    trajectory is scattered once. Returns the summaries in the order of ``pairs``."""
+    traj_f = client.scatter(trajectory, broadcast=True, hash=False)
+    prod_f = client.scatter(product, broadcast=True, hash=False)
+    futs = [client.submit(_file_task, str(Path(a).resolve()), str(Path(b).resolve()), prod_f, traj_f,
+                          chunk_size, pure=False) for a, b in pairs]
+    return client.gather(futs)

@@ -140,7 +140,8 @@ def test_dask_local_cluster_equals_local_run(setup, tmp_path):
     pytest.importorskip("distributed")
     from distributed import Client, LocalCluster
 
-    from lidarcal.distributed import map_files, run_files
+    from lidarcal.distributed import run_files
+    from lidarcal.streaming import map_files
     from lidarcal.radiometry.streamed import correct_intensity_file
     from lidarcal.streaming import apply_calibration_file, apply_product
 

@@ -1,5 +1,5 @@
 """``lidarcal intensity`` streamed: the file :func:`correct_by_source` + :func:`write_corrected_strip`
-write, chunk by chunk (Habib Eq. 35-36, conventions Section 5; docs/scale.md).
+write, chunk by chunk (Habib Eq. 35-36, docs/conventions.md Section 5; docs/scale.md).
 
 The correction is point-wise except for three whole-cloud quantities, found by a first pass
 that reads only X, Y, Z and the point source id (LAZ layers skipped), per flight line
