@@ -78,8 +78,14 @@ class LidarcalAlgorithm(QgsProcessingAlgorithm):
         return super().flags() & ~compat.NO_THREADING
 
     # -- running -------------------------------------------------------------------------------
+    #: run inside the engine's output guard and transaction; False for the dependency installer,
+    #: which runs before the engine's packages (laspy) can be imported and replaces its folder itself
+    GUARDED = True
+
     def processAlgorithm(self, parameters, context, feedback):
         bridge.ensure_engine_path()
+        if not self.GUARDED:
+            return bridge.engine_call(self.compute, parameters, context, feedback)
         bridge.engine_call(self.guard_parameters, parameters, context)   # before any work
         with bridge.engine("io.atomic").output_transaction():            # outputs renamed together
             result = bridge.engine_call(self.compute, parameters, context, feedback)

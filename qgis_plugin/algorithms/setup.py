@@ -13,6 +13,7 @@ from .base import LidarcalAlgorithm, tr
 
 
 class InstallDependencies(LidarcalAlgorithm):
+    GUARDED = False          # runs before laspy exists; deps.install swaps its folder atomically
     NAME = "install_dependencies"
     DISPLAY = "Install missing packages"
     GROUP = "Setup"
