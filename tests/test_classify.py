@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import re
+import os
 from pathlib import Path
 
 import numpy as np
@@ -14,7 +15,8 @@ from lidarcal.classify import (MaximumLikelihoodClassifier, accuracy_report, cla
 from lidarcal.errors import DegenerateError, InputError
 from lidarcal.raster import GridSpec, read_geotiff, write_geotiff
 
-SEED = Path(__file__).resolve().parents[2] / "shared" / "seeds" / "habib2011-lidar-calibration-radiometric-correction.txt"
+SEED = (Path(os.environ.get("LIDARCAL_SHARED") or Path(__file__).resolve().parents[2] / "shared")
+        / "seeds" / "habib2011-lidar-calibration-radiometric-correction.txt")
 
 
 def _seed_tables():

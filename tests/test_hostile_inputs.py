@@ -720,6 +720,7 @@ def test_processing_algorithms_refuse(work, cid, alg, params, monkeypatch):
     import qgis_plugin
     from qgis.core import QgsApplication
 
+    plug = None
     if QgsApplication.processingRegistry().providerById("lidarcal") is None:
         plug = qgis_plugin.classFactory(qgis_harness.StubIface())
         plug.initGui()
@@ -736,6 +737,8 @@ def test_processing_algorithms_refuse(work, cid, alg, params, monkeypatch):
         assert sorted(set(after) - set(before)) == [] and all(after.get(k) == v for k, v in before.items())
     finally:
         restore(work)
+        if plug is not None:   # leave the registry as found: test_qgis_plugin registers its own provider
+            plug.unload()
 
 
 def test_quality_counts_dropped_control_points(work, tmp_path, monkeypatch, capsys, caplog):

@@ -83,30 +83,12 @@ def grid_normals(xyz, cell: float = None, min_points: int = 5, max_rms: float = 
         for dj in (-1, 0, 1):
             B[:, 1:-1, 1:-1] += M[:, 1 + di:h - 1 + di, 1 + dj:w - 1 + dj]
     B = B.reshape(10, size)
-    cnt_all = B[0]
     cells = np.flatnonzero(M[0].reshape(size) > 0)          # occupied cells only
     lut = np.full(size, -1, dtype=np.int64)
     lut[cells] = np.arange(cells.size)
     inverse = lut[flat]
     S = B[:, cells]
-    cnt = S[0]
-    ok = cnt >= min_points
-    safe = np.where(ok, cnt, 1.0)
-    mx, my, mz = S[1] / safe, S[2] / safe, S[3] / safe
-    cov = (S[4] / safe - mx * mx, S[5] / safe - mx * my, S[6] / safe - mx * mz,
-           S[7] / safe - my * my, S[8] / safe - my * mz, S[9] / safe - mz * mz)
-    normal, lam = smallest_eigenvector(*cov)
-    collinear = ~(lam[1] > 1e-6 * np.maximum(lam[0], 1e-300))
-    rough = ~(np.sqrt(np.maximum(lam[2], 0.0)) <= max_rms)
-    bad = ~ok | collinear | rough | ~np.all(np.isfinite(normal), axis=1)
-    normal[bad] = np.nan
-    del cnt_all
-    out = normal[inverse]
-    # distance of each point from its block's plane: |n . p - n . centroid|
-    d_cell = normal[:, 0] * mx + normal[:, 1] * my + normal[:, 2] * mz
-    offset = np.abs(np.einsum("ij,ij->i", p, out) - d_cell[inverse])
-    out[~(offset <= max_offset)] = np.nan
-    return out, float(cell)
+    return normals_from_moments(S, p, inverse, min_points, max_rms, max_offset), float(cell)
 
 
 def smallest_eigenvector(a00, a01, a02, a11, a12, a22):
@@ -149,3 +131,27 @@ def smallest_eigenvector(a00, a01, a02, a11, a12, a22):
         v = np.stack([bx * inv, by * inv, bz * inv], axis=1)
     v *= np.where(v[:, 2] < 0, -1.0, 1.0)[:, None]
     return v, (lam1, lam2, lam3)
+
+
+def normals_from_moments(S, p, inverse, min_points, max_rms, max_offset):
+    """Per-point plane normals from the 3x3-block moment sums ``S`` (10 x cells: count, sums of
+    x, y, z and of the six products) of the cells; ``inverse`` maps each point of ``p`` to its
+    cell. A cell's normal is NaN with fewer than ``min_points``, collinear or rough (plane rms >
+    ``max_rms``) points; a point's normal is NaN farther than ``max_offset`` from its plane."""
+    cnt = S[0]
+    ok = cnt >= min_points
+    safe = np.where(ok, cnt, 1.0)
+    mx, my, mz = S[1] / safe, S[2] / safe, S[3] / safe
+    cov = (S[4] / safe - mx * mx, S[5] / safe - mx * my, S[6] / safe - mx * mz,
+           S[7] / safe - my * my, S[8] / safe - my * mz, S[9] / safe - mz * mz)
+    normal, lam = smallest_eigenvector(*cov)
+    collinear = ~(lam[1] > 1e-6 * np.maximum(lam[0], 1e-300))
+    rough = ~(np.sqrt(np.maximum(lam[2], 0.0)) <= max_rms)
+    bad = ~ok | collinear | rough | ~np.all(np.isfinite(normal), axis=1)
+    normal[bad] = np.nan
+    out = normal[inverse]
+    # distance of each point from its block's plane: |n . p - n . centroid|
+    d_cell = normal[:, 0] * mx + normal[:, 1] * my + normal[:, 2] * mz
+    offset = np.abs(np.einsum("ij,ij->i", p, out) - d_cell[inverse])
+    out[~(offset <= max_offset)] = np.nan
+    return out

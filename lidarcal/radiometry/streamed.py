@@ -37,7 +37,7 @@ import numpy as np
 from ..errors import InputError
 from ..io.chunked import DEFAULT_CHUNK, ChunkWriter, OffsetOverflow, open_chunks
 from ..progress import check, tick
-from .normals import smallest_eigenvector
+from .normals import normals_from_moments
 from .strips import EXTRA_DIMS
 
 log = logging.getLogger(__name__)
@@ -174,23 +174,8 @@ def _window_normals(xyz, line, first, count, min_points=5, max_rms=0.15, max_off
         S, inverse, p, first = _dense_block_sums(xyz, ij, first, count, line, lo, hi, wl, hl)
     else:
         S, inverse, p, first = _sparse_block_sums(xyz, ij, first, count, line)
-    cnt = S[0]
-    ok = cnt >= min_points
-    safe = np.where(ok, cnt, 1.0)
-    mx, my, mz = S[1] / safe, S[2] / safe, S[3] / safe
-    cov = (S[4] / safe - mx * mx, S[5] / safe - mx * my, S[6] / safe - mx * mz,
-           S[7] / safe - my * my, S[8] / safe - my * mz, S[9] / safe - mz * mz)
-    normal, lam = smallest_eigenvector(*cov)
-    collinear = ~(lam[1] > 1e-6 * np.maximum(lam[0], 1e-300))
-    rough = ~(np.sqrt(np.maximum(lam[2], 0.0)) <= max_rms)
-    bad = ~ok | collinear | rough | ~np.all(np.isfinite(normal), axis=1)
-    normal[bad] = np.nan
-    inv = inverse[first:first + count]
-    out = normal[inv]
-    d_cell = normal[:, 0] * mx + normal[:, 1] * my + normal[:, 2] * mz
-    offset = np.abs(np.einsum("ij,ij->i", p[first:first + count], out) - d_cell[inv])
-    out[~(offset <= max_offset)] = np.nan
-    return out
+    return normals_from_moments(S, p[first:first + count], inverse[first:first + count], min_points, max_rms,
+                                max_offset)
 
 
 # a dense local grid over the chunk's bounding box up to this many cells (or one a point;
