@@ -523,3 +523,34 @@ def test_trajectory_error_at_interpolates_the_nuisance_nodes():
     # the JSON round trip keeps them
     back = CalibrationResult.from_dict(res.to_dict())
     assert back.trajectory_errors[0]["values"] == vals.tolist()
+
+
+def test_two_identical_calibrations_give_identical_bytes():
+    """Issue 13 item 4: the tiles' partial sums are added in a fixed order (task index), not
+    in the thread pool's completion order, so calibration.json does not depend on timing."""
+    from lidarcal.calibration import calibrate
+
+    strips, traj, _, _ = block(strip_errors=True, seed=2)
+    texts = []
+    for workers in (4, 3):
+        res = calibrate(strips, traj, workers=workers, iterations=3, max_tiles_per_pair=12)
+        d = res.to_dict()
+        d.pop("created")
+        d.pop("timings")
+        d["options"].pop("workers")
+        texts.append(json.dumps(d, sort_keys=True))
+    assert texts[0] == texts[1]
+
+
+def test_calibration_package_steps_are_public():
+    """The calibration is a package of named steps; the old module's names still import."""
+    import lidarcal.calibration as cal
+    from lidarcal.calibration import steps
+
+    for name in ("calibrate", "CalibrationResult", "apply_calibration", "trajectory_error_at",
+                 "fast_geometry", "error_model_options", "gauss_markov_precision", "DEFAULTS",
+                 "NUISANCE_NAMES", "_pair_tile_task", "_TileCache", "_options"):
+        assert hasattr(cal, name), name
+    for name in ("plan_pairs_and_tiles", "strip_geometry", "structural_rules", "choose_parameters",
+                 "iteration_sums", "final_covariance"):
+        assert callable(getattr(steps, name)), name

@@ -712,7 +712,7 @@ def test_zip_has_metadata_code_engine_icon_and_licence(plugin_zip):
     names = zipfile.ZipFile(plugin_zip).namelist()
     assert {n.split("/")[0] for n in names} == {"lidarcal_qgis"}  # one top-level folder
     for need in ("metadata.txt", "__init__.py", "provider.py", "dialog.py", "icons/lidarcal.svg", "icons/lidarcal.png", "LICENSE",
-                 "lidarcal/__init__.py", "lidarcal/calibration.py", "lidarcal/io/las.py", "algorithms/base.py"):
+                 "lidarcal/__init__.py", "lidarcal/calibration/__init__.py", "lidarcal/io/las.py", "algorithms/base.py"):
         assert "lidarcal_qgis/" + need in names, need
     assert not [n for n in names if "__pycache__" in n or n.endswith((".pyc", "build_zip.py"))]
     meta = zipfile.ZipFile(plugin_zip).read("lidarcal_qgis/metadata.txt").decode()

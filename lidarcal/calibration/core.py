@@ -1,0 +1,190 @@
+"""``calibrate``: the quasi-rigorous calibration as a sequence of named steps
+(:mod:`lidarcal.calibration.steps`; Habib Section 2, steps 1-7; docs/calibration.md)."""
+from __future__ import annotations
+
+import logging
+import time
+from typing import List
+
+import numpy as np
+
+from ..adjustment import robust_scale, solve
+from ..biasmodel import PARAM_NAMES
+from ..errors import DegenerateError, InputError
+from ..progress import check, tick
+from .nuisance import error_model, nuisance_layout, nuisance_prior
+from .options import _options, _select_params
+from .result import CalibrationResult
+from .steps import (Workspace, check_sums, choose_parameters, control_summary, correlation_warnings,
+                    final_covariance, iteration_sums, pair_summaries, plan_pairs_and_tiles,
+                    strip_geometry, structural_rules, trajectory_error_entries)
+
+log = logging.getLogger(__name__)
+M = len(PARAM_NAMES)
+
+
+def _check_inputs(strips, trajectory, control):
+    if len(strips) == 0:
+        raise InputError("no strips given; pass at least two overlapping flight lines")
+    if len(strips) < 2 and control is None:
+        raise DegenerateError(f"only one strip ({strips[0].name or 'strip 1'}) was given: the quasi-"
+                              "rigorous calibration needs at least two overlapping strips (or one strip "
+                              "with control points); if one file holds several flight lines, give them "
+                              "distinct point source ids")
+    for s in strips:
+        trajectory.check_covers(s.require_time(), what=f"points of {s.name or 'a strip'}",
+                                time_system=s.time_system)
+
+
+def calibrate(strips, trajectory, control=None, pairs="auto", params=None, progress=None,
+              cancel=None, **options) -> CalibrationResult:
+    """Estimate the 8 biases of Habib Eq. 8 from overlapping strips (and control).
+
+    ``strips``: list of :class:`lidarcal.io.las.Strip` (one flight line each, with GPS time);
+    ``trajectory``: :class:`lidarcal.trajectory.Trajectory`; ``control``:
+    :class:`lidarcal.io.control.ControlPoints` or None; ``pairs``: 'auto' or '1-2,3-4' (1-based,
+    in the order of ``strips``) or a list of tuples; ``params``: names to solve (overrides the
+    estimability analysis) or None; options: see ``DEFAULTS``.
+
+    Raises :class:`DegenerateError` (one strip, no overlap, nothing estimable),
+    :class:`TimeSpanError` (trajectory does not cover the points or time systems differ),
+    :class:`InputError` (bad options).
+    """
+    t_start = time.perf_counter()
+    opts = _options(options)
+    forced = _select_params(params)
+    strips = list(strips)
+    tick(progress, 0.0, "checking times")
+    _check_inputs(strips, trajectory, control)
+    n = len(strips)
+    names = [s.name or f"strip{i + 1}" for i, s in enumerate(strips)]
+    rng = np.random.default_rng(opts["seed"])
+
+    # step 1: strip pairs and their tiles (fixed for all iterations), Habib 2.3.1
+    plan = plan_pairs_and_tiles(strips, trajectory, control, pairs, opts, rng, cancel)
+    pair_list = plan.pairs
+    t_pairs = time.perf_counter() - t_start
+
+    # step 2: the points used and their geometry (conventions Section 1)
+    tick(progress, 0.02, "geometry")
+    data, near_local = strip_geometry(strips, trajectory, control, plan, names, opts, cancel)
+    has_vctrl = control is not None
+    t_geom = time.perf_counter() - t_start - t_pairs
+
+    # step 3a: structural rules (Habib Section 2.2)
+    rules, cands = structural_rules(pair_list, has_vctrl, forced)
+
+    # step 4: nuisance parameters, the trajectory errors as Gauss-Markov series
+    strip_nodes, n_node = nuisance_layout(data, opts["nuisance_seconds"])
+    P = M + (6 * n_node if opts["nuisance"] else 0)
+    prior = None
+    if opts["nuisance"]:
+        sig, taus = error_model(opts, has_vctrl)
+        prior = nuisance_prior(strip_nodes, n_node, sig, taus)
+
+    # consider parameters: what a parameter held fixed may be off by (decision: the in-situ
+    # lever arm dZ to ~1 cm; a range bias without control, Habib found 0.118 m); its possible
+    # error moves the estimates through the correlations (e.g. dr into dS, Habib Table 2
+    # experiment I), which is added to their covariance (adjustment._consider).
+    consider = np.array([opts["consider_sigma"].get(nm, 0.0) for nm in PARAM_NAMES])
+    carried = np.array([j == 6 and not opts["dr_from_strips"] for j in range(M)])
+
+    ws = Workspace(data, pair_list, opts, P,
+                   control_xyz=None if not has_vctrl else control.xyz[plan.ctrl_ok],
+                   ctrl_ok_ids=plan.ctrl_ok, near_local=near_local)
+
+    # step 5: iterations (Habib steps 5-7)
+    delta = np.zeros(M)
+    xfull = np.zeros(P)          # biases and nuisances of the last solution
+    solved = est = sol = None
+    scale = 0.1  # a-priori normal-distance precision (m) for the first iteration's weights
+    history, t_iter = [], []
+    first_groups, first_stats = None, {}
+    converged = False
+    warnings: List[str] = []
+    rel = np.array([np.inf])
+    n_iter = int(opts["iterations"])
+    it = 0
+    sums = None
+    for it in range(n_iter):
+        t_it0 = time.perf_counter()
+        check(cancel)
+        sums = iteration_sums(ws, it, n_iter, delta, scale, xfull, progress, cancel)
+        check_sums(sums, pair_list, opts, warnings)
+        if it == 0:
+            # step 3b: estimability on the first iteration's normal matrix (Habib 2.2)
+            first_groups = dict(sums.ne.groups)
+            first_stats = sums.pair_stats
+            est = choose_parameters(sums.ne, sums.betas, cands, rules, forced, opts)
+            solved = est.solved
+        # Habib Eq. 25, 26, 28 with the nuisances and their prior
+        sol = solve(sums.ne, solved, prior=prior, consider=consider, carried=carried)
+        step = sol.delta - delta
+        delta = sol.delta
+        xfull = np.concatenate([delta, sol.nuisance])
+        r = np.concatenate(sums.resid) if sums.resid else np.zeros(0)
+        if r.size:
+            scale = max(robust_scale(r), 0.005)
+        history.append(delta.tolist())
+        t_iter.append(round(time.perf_counter() - t_it0, 2))
+        sig = np.sqrt(np.diag(sol.covariance))
+        rel = np.abs(step[solved]) / np.maximum(sig[solved], 1e-12)
+        log.info("iteration %d: delta=%s max change %.3g sigma, q=%d, scale %.4f m", it + 1,
+                 np.array2string(delta, precision=6), rel.max(), sol.q, scale)
+        if it >= 1 and rel.max() < opts["tol"]:
+            converged = True
+            break
+    if not converged:
+        warnings.append(f"not converged after {n_iter} iterations (last change {rel.max():.2g} sigma); "
+                        "raise iterations or check the data")
+    tick(progress, 1.0, "done")
+
+    # step 6: the reported covariance
+    sol.covariance = final_covariance(sol, prior, opts, n, solved)
+    warnings.extend(correlation_warnings(sol.covariance, solved, opts["corr_warn"]))
+
+    # step 7: the result
+    ne_total = sums.ne
+    pairs_out = pair_summaries(pair_list, data, first_groups, ne_total, first_stats, delta)
+    control_out = control_summary(sums.ctrl_info, first_groups, ne_total, delta) if has_vctrl else None
+    return build_result(delta, sol, est, solved, forced, opts, pairs, names, strips, data, control,
+                        strip_nodes, n_node, pairs_out, control_out, warnings, it, converged, history,
+                        {"calibrate_s": time.perf_counter() - t_start, "pairs_and_tiles_s": t_pairs,
+                         "geometry_s": t_geom, "iterations_s": t_iter})
+
+
+def build_result(delta, sol, est, solved, forced, opts, pairs, names, strips, data, control,
+                 strip_nodes, n_node, pairs_out, control_out, warnings, it, converged, history,
+                 timings) -> CalibrationResult:
+    """Step 7: status and reasons of every parameter, the estimability report, the estimated
+    trajectory errors, the options as used; a :class:`CalibrationResult`."""
+    status = {name: ("estimated" if solved[j] else "fixed") for j, name in enumerate(PARAM_NAMES)}
+    reasons = {k: v for k, v in est.reasons.items() if status.get(k) == "fixed"}
+    for name in PARAM_NAMES:
+        if status[name] == "fixed" and name not in reasons:
+            reasons[name] = ("held fixed by --params" if forced is not None
+                             else "held fixed: the normal matrix does not determine it in this configuration")
+    estimability = {"rank": est.rank, "condition": est.condition, "visibility": est.visibility,
+                    "clusters": sol.clusters, "sigma_inflation": sol.inflation.tolist(),
+                    "sigma_model": sol.sigma_model.tolist(), "sigma_cluster_robust": sol.sigma_robust.tolist(),
+                    "sigma_consider": sol.sigma_consider.tolist(),
+                    "nuisance": bool(opts["nuisance"])}
+    if opts["nuisance"]:
+        means, traj_errors = trajectory_error_entries(sol, data, names, strip_nodes, n_node)
+        estimability["strip_errors"] = means
+        estimability["nuisance_nodes"] = [k for _, k, _ in strip_nodes]
+    else:
+        traj_errors = []
+    warnings = list(warnings) + list(est.warnings)
+    opts_out = dict(opts)
+    opts_out["pairs"] = pairs if isinstance(pairs, str) or pairs is None else [list(map(int, q)) for q in pairs]
+    opts_out["params"] = None if forced is None else [nm for nm, f in zip(PARAM_NAMES, forced) if f]
+    return CalibrationResult(
+        delta=delta, covariance=sol.covariance, covariance_formal=sol.covariance_formal,
+        status=status, reasons=reasons, sigma0=sol.sigma0, q=sol.q, m=sol.m, iterations=it + 1,
+        converged=converged, pairs=pairs_out, control=control_out, estimability=estimability,
+        warnings=warnings, options=opts_out,
+        inputs={"strips": names, "points": [int(s.n) for s in strips],
+                "points_used": [int(d.used.size) for d in data],
+                "control_points": 0 if control is None else int(len(control))},
+        trajectory_errors=traj_errors, history=history, timings=timings)

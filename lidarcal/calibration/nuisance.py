@@ -1,0 +1,93 @@
+"""Nuisance layout of the calibration: the GNSS/INS trajectory errors of every strip as
+first-order Gauss-Markov series sampled at nodes (docs/calibration.md, *Honest sigmas*).
+
+Decision: GNSS/INS errors are first-order Gauss-Markov processes with correlation times of
+tens of seconds (as POS error models and the simulator have them), independent between strips
+(minutes of turn apart). Each strip's six errors (E, N, U shift, pitch, roll, heading) are
+sampled at nodes at most ``nuisance_seconds`` apart and interpolated linearly; their prior is
+the exact GM precision of the nodes (:func:`gauss_markov_precision`), so neighbouring nodes
+are tied together as strongly as the process ties them. The six columns of a node enter the
+observations like the lever-arm shift and the boresight columns dw, dphi, dk of Habib Eq. 8
+(:func:`lidarcal.calibration.observations._nuisance_block`).
+"""
+from __future__ import annotations
+
+from typing import List, Tuple
+
+import numpy as np
+
+#: order of the six nuisances of a node (shifts in m, attitude errors in rad)
+NUISANCE_NAMES = ("shift_X", "shift_Y", "shift_Z", "pitch", "roll", "heading")
+
+
+def gauss_markov_precision(n_nodes: int, step: float, sigma: float, tau: float) -> np.ndarray:
+    """Precision matrix of a stationary first-order Gauss-Markov process (standard deviation
+    ``sigma``, correlation time ``tau``) sampled at ``n_nodes`` nodes ``step`` apart:
+    ``x_1 ~ N(0, sigma^2)``, ``x_{i+1} = rho x_i + w``, ``rho = exp(-step / tau)``,
+    ``w ~ N(0, sigma^2 (1 - rho^2))``: tridiagonal, its inverse is ``sigma^2 rho^|i-j|``."""
+    Q = np.zeros((n_nodes, n_nodes))
+    if n_nodes == 1 or step <= 0:
+        Q[:] = 1.0 / sigma ** 2 if n_nodes == 1 else 0.0
+        return Q
+    rho = float(np.exp(-step / tau))
+    c = 1.0 / (sigma ** 2 * (1.0 - rho ** 2))
+    i = np.arange(n_nodes)
+    Q[i, i] = c * (1.0 + rho ** 2)
+    Q[0, 0] = Q[-1, -1] = c
+    Q[i[:-1], i[1:]] = Q[i[1:], i[:-1]] = -c * rho
+    return Q
+
+
+def nuisance_layout(data, node_dt: float) -> Tuple[List[tuple], int]:
+    """Nodes of every strip's error series, at most ``node_dt`` s apart (0: one node per strip).
+
+    Sets on each :class:`~lidarcal.calibration.observations._StripData` the global node before
+    and after each used point (``node``, ``node1``) and the linear interpolation weight of the
+    later one (``frac``). Returns ``([(first node, nodes, step s) per strip], total nodes)``.
+    """
+    node_dt = float(node_dt or 0.0)
+    n_node = 0
+    strip_nodes = []
+    for d in data:
+        t0s = float(d.t.min()) if d.t.size else 0.0
+        span = (float(d.t.max()) - t0s) if d.t.size else 0.0
+        k = max(2, int(np.ceil(span / node_dt)) + 1) if node_dt > 0 and span > 0 else 1
+        step = span / (k - 1) if k > 1 else 0.0
+        if k > 1:
+            f = (d.t - t0s) / step
+            j = np.clip(np.floor(f).astype(np.int64), 0, k - 2)
+            d.frac = np.clip(f - j, 0.0, 1.0)
+            d.node, d.node1 = n_node + j, n_node + j + 1
+        else:
+            d.frac = np.zeros(d.t.size)
+            d.node = d.node1 = np.full(d.t.size, n_node, np.int64)
+        strip_nodes.append((n_node, k, step))
+        n_node += k
+    return strip_nodes, n_node
+
+
+def error_model(opts: dict, has_vctrl: bool) -> Tuple[np.ndarray, List[float]]:
+    """The six a-priori sigmas (shift E, N, U in m; pitch, roll, heading in rad; 0 = not a
+    nuisance) and correlation times (s) of the nuisances, from the options."""
+    att = np.radians(opts["attitude_sigma_deg"])        # roll, pitch, heading
+    pos = np.asarray(opts["position_sigma_m"], float).copy()
+    vn = opts["vertical_nuisance"]
+    if vn is False or (vn == "auto" and has_vctrl):
+        pos[2] = 0.0
+    sig = np.concatenate([pos, [att[1], att[0], att[2]]])  # order: shifts, pitch, roll, heading
+    taus = [float(opts["position_tau_s"])] * 3 + [float(opts["attitude_tau_s"])] * 3
+    return sig, taus
+
+
+def nuisance_prior(strip_nodes, n_node: int, sig, taus) -> np.ndarray:
+    """Block-diagonal prior precision of all nodes (per strip and component the exact GM
+    precision, :func:`gauss_markov_precision`; sigma 0: held at zero by a stiff prior)."""
+    prior = np.zeros((6 * n_node, 6 * n_node))
+    for o, k, step in strip_nodes:
+        for c in range(6):
+            ix = 6 * (o + np.arange(k)) + c
+            if sig[c] > 0:
+                prior[np.ix_(ix, ix)] = gauss_markov_precision(k, step, sig[c], taus[c])
+            else:   # sigma 0: that error is not a nuisance (held at zero)
+                prior[ix, ix] = 1e16
+    return prior

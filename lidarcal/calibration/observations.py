@@ -1,0 +1,256 @@
+"""Observations of the calibration: point-to-patch pairs of two strips in one tile (Habib
+Eq. 11 along the patch normal, Section 2.3.1) and of control points with a strip (Habib
+Eq. 12), as additive partial normal equations (:class:`lidarcal.adjustment.NormalEquations`);
+the per-strip nuisance columns (trajectory errors interpolated between nodes) are appended.
+Decisions: docs/calibration.md (*Decisions where the paper is silent*).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from ..adjustment import NormalEquations, tukey_weights
+from ..biasmodel import PARAM_NAMES, design_matrix
+from ..correspondence import point_to_patch, triangulate
+
+from .nuisance import NUISANCE_NAMES  # noqa: F401  (order of the nuisance columns)
+
+M = len(PARAM_NAMES)
+_NUI_COLS = (3, 4, 5)  # design columns dw, dphi, dk: a strip's attitude error acts like them
+
+
+@dataclass
+class _StripData:
+    """A strip reduced to the points the calibration uses (``used``: sorted indices)."""
+
+    name: str
+    xyz: np.ndarray      # (n_used, 3) biased coordinates
+    t: np.ndarray
+    geom: object         # Geometry of the used points
+    heading: float       # circular mean of k
+    used: np.ndarray
+    node: Optional[np.ndarray] = None   # global nuisance node before every used point
+    node1: Optional[np.ndarray] = None  # and after it (the same for one node per strip)
+    frac: Optional[np.ndarray] = None   # linear interpolation weight of ``node1``
+
+    def local(self, gidx):
+        return np.searchsorted(self.used, gidx)
+
+
+@dataclass
+class _Pair:
+    a: int
+    b: int
+    name: str
+    relation: str      # 'opposite' | 'same' | 'crossing'
+    tiles: list
+
+
+class _TileCache:
+    """TIN and kd-tree of one tile's S2 points, built once and reused by every iteration.
+
+    The TIN is built on S2's *biased* coordinates; each iteration S1's points are carried into
+    that frame (``X_A - A_A delta + c_B``, with ``c_B`` the S2 correction ``A_B delta`` fitted
+    as a linear function of X, Y, Z over the tile, exact to about a millimetre because the
+    correction field is smooth), so triangulation and plane fits need not be redone.
+    """
+
+    def __init__(self):
+        self.tin = None
+        self.tree = None
+        self.tin_idx = None
+        self.tree2 = None   # 2D kd-tree (control: carrying the control into the strip's frame)
+
+    def build(self, surf, tin_idx=None) -> bool:
+        """Build (once) the TIN of ``surf[tin_idx]`` and the kd-tree of ``surf``; False when
+        the points cannot be triangulated (collinear or too few)."""
+        if self.tin is None:
+            from scipy.spatial import QhullError
+
+            self.tin_idx = np.arange(surf.shape[0]) if tin_idx is None else tin_idx
+            try:
+                self.tin = triangulate(surf[self.tin_idx, :2])
+            except (QhullError, ValueError):
+                self.tin = False
+            self.tree = cKDTree(surf)
+        return self.tin is not False
+
+
+
+def _linear_field(xyz, values):
+    """Least-squares fit ``values ~ c0 + C (xyz - mean)``; returns a function of xyz."""
+    mu = xyz.mean(axis=0)
+    X = np.column_stack([np.ones(xyz.shape[0]), xyz - mu])
+    coef, *_ = np.linalg.lstsq(X, values, rcond=None)
+    return lambda p: np.column_stack([np.ones(p.shape[0]), p - mu]) @ coef
+
+
+def _control_field(surf, corr, ctrl_xyz, delta, cache=None, k: int = 16):
+    """The strip's correction at each control point: mean of its ``k`` nearest strip points'
+    (the correction field is smooth, so this is exact to well under a millimetre)."""
+    if not np.any(delta):
+        return 0.0
+    tree = getattr(cache, "tree2", None)
+    if tree is None:
+        tree = cKDTree(surf[:, :2])
+        if cache is not None:
+            cache.tree2 = tree
+    k = min(k, surf.shape[0])
+    _, nn = tree.query(ctrl_xyz[:, :2], k=k)
+    nn = nn.reshape(ctrl_xyz.shape[0], k)
+    return corr[nn].mean(axis=1)
+
+
+def _search_opts(opts):
+    return dict(max_distance=opts["max_distance"], max_edge=opts["max_edge"], normal=opts["normal"],
+                k_plane=opts["k_plane"], max_roughness=opts["max_roughness"], tilt_snr=opts["tilt_snr"])
+
+
+def _nuisance_block(d: "_StripData", rows, normal, gs, sign, n_nui):
+    """Sparse nuisance columns of pairs on strip ``d`` (``rows``: local indices of its points).
+
+    The strip's trajectory errors are sampled at nodes and interpolated linearly in time
+    (weights ``1 - frac`` and ``frac``); per node six columns: ground shift E, N, U (the patch
+    normal) and pitch, roll, heading (``A^T n`` of dw, dphi, dk: an INS attitude error moves a
+    point like a boresight error at that instant)."""
+    import scipy.sparse as sp
+
+    nrow = normal.shape[0]
+    eff = np.column_stack([normal, gs[:, _NUI_COLS[0]], gs[:, _NUI_COLS[1]], gs[:, _NUI_COLS[2]]]) * sign
+    f1 = d.frac[rows]
+    r = np.repeat(np.arange(nrow), 6)
+    c = np.arange(6)
+    m0 = sp.csr_matrix(((eff * (1.0 - f1)[:, None]).ravel(),
+                        (r, (6 * d.node[rows][:, None] + c).ravel())), shape=(nrow, n_nui))
+    m1 = sp.csr_matrix(((eff * f1[:, None]).ravel(),
+                        (r, (6 * d.node1[rows][:, None] + c).ravel())), shape=(nrow, n_nui))
+    return m0 + m1
+
+
+def _with_nuisances(g, blocks):
+    import scipy.sparse as sp
+
+    nui = blocks[0]
+    for b in blocks[1:]:
+        nui = nui + b
+    return sp.hstack([sp.csr_matrix(g), nui], format="csr")
+
+
+
+def _pair_tile_task(sa: _StripData, sb: _StripData, ca, cb, tile, cache: _TileCache, group,
+                    delta, scale, iteration, opts, P, n_strips, ia_strip, ib_strip, xfull):
+    """One independent task: correspondences in one tile of one strip pair -> partial sums.
+
+    ``ca``, ``cb``: current corrections ``A delta`` of the used points of S1 and S2.
+    """
+    la = sa.local(tile.idx_a)
+    lb = sb.local(tile.idx_b)
+    surf = sb.xyz[lb]
+    if cache.tin is None:
+        # TIN on at most tin_points of S2 (about 4 per S1 point), plane fits on all of them
+        cap = max(int(opts["tin_points"]), 4 * la.size)
+        tin_idx = None
+        if lb.size > cap:
+            r = np.random.default_rng(abs(hash(tile.key)) % (2 ** 32))
+            tin_idx = np.sort(r.choice(lb.size, cap, replace=False))
+        cache.build(surf, tin_idx)
+    if cache.tin is False:
+        return None
+    field_b = _linear_field(surf, cb[lb]) if np.any(delta) else (lambda p: 0.0)
+    pa_b = sa.xyz[la]
+    search = pa_b - ca[la] + field_b(pa_b)   # S1 corrected, carried into S2's biased frame
+    cor = point_to_patch(search, surf[cache.tin_idx], tin=cache.tin, tree=cache.tree,
+                         plane_surface=surf if opts["normal"] == "plane" else None, **_search_opts(opts))
+    ia = la[cor.idx_a]
+    ib = lb[cache.tin_idx[cor.idx_b]]
+    ga, gb = sa.geom, sb.geom
+    AA = design_matrix(ga.x[ia], ga.z[ia], ga.k[ia], ga.beta[ia])
+    AB = design_matrix(gb.x[ib], gb.z[ib], gb.k[ib], gb.beta[ib])
+    gA = np.einsum("nij,ni->nj", AA, cor.normal)
+    gB = np.einsum("nij,ni->nj", AB, cor.normal)
+    g = gA - gB                                                     # Habib Eq. 11, along n
+    l = np.einsum("ni,ni->n", sa.xyz[ia] - cor.anchor, cor.normal)  # biased discrepancy along n
+    a_full = g.copy()
+    if not opts["dr_from_strips"]:
+        # The range bias is estimated from the control only, but its effect on the strip
+        # discrepancies (sin/cos of beta differ between the strips) is real: it is moved to the
+        # observation side at the current (control-determined) estimate instead of being
+        # dropped, which would leak it into dS (dS error ~ dr / 2|z|) and from there into dY, dw.
+        l = l - g[:, 6] * delta[6]
+        g[:, 6] = 0.0
+    if P > M:
+        g = _with_nuisances(g, [_nuisance_block(sa, ia, cor.normal, gA, 1.0, P - M),
+                                _nuisance_block(sb, ib, cor.normal, gB, -1.0, P - M)])
+    cluster = np.floor(sa.t[ia] / opts["cluster_seconds"]).astype(np.int64)
+    resid = l - g @ xfull                    # residual with biases and strip errors removed
+    w = np.full(l.size, 1.0 / scale ** 2)
+    if opts["robust"] and iteration > 0 and resid.size:
+        w *= tukey_weights(resid - np.median(resid), scale)
+    a2 = ((AA - AB) ** 2).sum(axis=1)
+    if not opts["dr_from_strips"]:
+        a2[:, 6] = 0.0
+    ne = NormalEquations.from_pairs(g, l, w, cluster, group, a2=a2,
+                                    resid=resid if P > M else None, a_full=a_full)
+    return ne, resid, cor.stats, ga.beta[ia]
+
+
+def _control_task(si: int, sd: _StripData, cs, ctrl_xyz, near_local, delta, scale, opts, P, n_strips,
+                  xfull, cache: Optional[_TileCache] = None):
+    """Habib Eq. 12 pairs of control points with the TIN patches of one strip (TIN and kd-tree
+    on the strip's biased points, built once in ``cache``; the control is carried into that
+    frame by the strip's local correction field, as in :class:`_TileCache`)."""
+    if near_local.size < 3:
+        return None
+    surf = sd.xyz[near_local]
+    cache = cache if cache is not None else _TileCache()
+    if not cache.build(surf):
+        return None
+    cor = point_to_patch(ctrl_xyz + _control_field(surf, cs[near_local], ctrl_xyz, delta, cache), surf,
+                         tin=cache.tin, tree=cache.tree, **_search_opts(opts))
+    if cor.n == 0:
+        return None
+    ib = near_local[cor.idx_b]
+    gg = sd.geom
+    AB = design_matrix(gg.x[ib], gg.z[ib], gg.k[ib], gg.beta[ib])
+    gB = np.einsum("nij,ni->nj", AB, cor.normal)
+    g = -gB                                                         # Habib Eq. 12, along n
+    l = np.einsum("ni,ni->n", ctrl_xyz[cor.idx_a] - cor.anchor, cor.normal)
+    w = np.full(l.size, 1.0 / (opts["sigma_control"] ** 2 + scale ** 2 / 2.0))
+    if P > M:
+        g = _with_nuisances(g, [_nuisance_block(sd, ib, cor.normal, gB, -1.0, P - M)])
+    resid = l - g @ xfull
+    return g, l, w, cor.idx_a, resid, (AB ** 2).sum(axis=1)
+
+
+def _eligible(strip, opts) -> np.ndarray:
+    """Indices of the points that may form correspondences: last returns only (earlier
+    returns are canopy) and not in ``exclude_classes`` (LAS 4/5 vegetation, 7/18 noise), when
+    the file records them. Decision: vegetation does not make planar patches."""
+    keep = np.ones(strip.n, bool)
+    d = strip.dims
+    if opts["last_returns"] and "return_number" in d and "number_of_returns" in d:
+        keep &= np.asarray(d["return_number"]) >= np.asarray(d["number_of_returns"])
+    if opts["exclude_classes"] and "classification" in d:
+        keep &= ~np.isin(np.asarray(d["classification"]), list(opts["exclude_classes"]))
+    if keep.sum() < 0.05 * strip.n:      # nothing sensible left: do not filter
+        keep[:] = True
+    return np.flatnonzero(keep)
+
+
+def _choose_tiles(tiles, opts, rng):
+    """Spread at most ``max_tiles_per_pair`` tiles over the overlap (random, seeded) and thin S1
+    inside them to about ``max_points_per_pair`` points."""
+    if len(tiles) > opts["max_tiles_per_pair"]:
+        pick = np.sort(rng.choice(len(tiles), size=int(opts["max_tiles_per_pair"]), replace=False))
+        tiles = [tiles[i] for i in pick]
+    total = sum(t.idx_a.size for t in tiles)
+    frac = min(1.0, opts["max_points_per_pair"] / max(total, 1))
+    if frac < 1.0:
+        for t in tiles:
+            keep = rng.random(t.idx_a.size) < frac
+            t.idx_a = t.idx_a[keep]
+    return tiles
+
