@@ -299,70 +299,90 @@ def solve(ne: NormalEquations, solved: Sequence[bool], fixed_values=None,
         raise DegenerateError(f"only {ne.q} point-patch pairs for {m} unknowns; the strips do not "
                               "overlap enough: check --pairs, the thresholds, or add strips")
 
-    def _inv(Nr):
-        scale = np.sqrt(np.diag(Nr))
-        if np.any(scale <= 0):
-            raise DegenerateError("a solved parameter has no information (zero column of N); hold "
-                                  "it fixed (--params)")
-        Ns = Nr / np.outer(scale, scale)
-        cond = np.linalg.cond(Ns)
-        if not np.isfinite(cond) or cond > 1e12:
-            raise DegenerateError(f"the normal matrix is singular (condition {cond:.3g}); hold more "
-                                  "parameters fixed (--params)")
-        return np.linalg.inv(Ns) / np.outer(scale, scale)
-
-    # bias-only system (formal covariance, Habib Eq. 26)
-    Nb = ne.N[np.ix_(idx, idx)]
-    bb = ne.b[idx] - ne.N[np.ix_(idx, fix_idx)] @ fixed[fix_idx]
-    Nb_inv = _inv(Nb)
+    Nb_inv = _inverse(ne.N[np.ix_(idx, idx)])          # bias-only system (Habib Eq. 26)
     if n_nui:
-        Q = None if prior is None else np.asarray(prior, float)
-        if Q is None or Q.shape not in ((n_nui,), (n_nui, n_nui)):
-            raise ValueError("prior weights (a vector) or a prior precision matrix are needed for "
-                             "every nuisance parameter")
-        if Q.ndim == 1:
-            Q = np.diag(Q)
-        full = np.concatenate([idx, M + np.arange(n_nui)])
-        Nf = ne.N[np.ix_(full, full)].copy()
-        Nf[m:, m:] += Q
-        bf = ne.b[full] - ne.N[np.ix_(full, fix_idx)] @ fixed[fix_idx]
-        Nf_inv = _inv(Nf)
-        xf = Nf_inv @ bf
-        x_all = np.zeros(P)
-        x_all[:M] = fixed
-        x_all[full] = xf
-        # redundancy: q pairs + n_nui pseudo-observations - (m + n_nui) unknowns (Habib Eq. 28)
-        epe = ne.epe(x_all) + float(xf[m:] @ Q @ xf[m:])
-        sigma0 = float(np.sqrt(max(epe, 0.0) / (ne.q - m)))
-        delta = x_all[:M].copy()
-        model = max(sigma0, 1.0) ** 2 * Nf_inv[:m, :m]
-        sig = np.sqrt(np.diag(model))
-        s_model, s_rob = np.zeros(M), np.zeros(M)
-        s_model[idx] = sig
-        J = len(ne.scores)
-        if robust_covariance and J > m + 1:
-            # cluster-robust covariance of the augmented system: the scores of the pairs (per
-            # cluster, at the previous iteration's estimate) plus the prior's own information
-            meat = np.zeros((full.size, full.size))
-            for sc in ne.scores.values():
-                v = sc[full]
-                meat += np.outer(v, v)
-            meat *= J / (J - 1.0)
-            meat[m:, m:] += Q
-            sand = (Nf_inv @ meat @ Nf_inv)[:m, :m]
-            s_rob[idx] = np.sqrt(np.clip(np.diag(sand), 0, None))
-            sig = np.maximum(sig, s_rob[idx])
-        # the model's correlations (stable, positive definite) with the larger of both sigmas
-        ms = np.sqrt(np.diag(model))
-        cov = np.zeros((M, M))
-        cov[np.ix_(idx, idx)] = model / np.outer(ms, ms) * np.outer(sig, sig)
-        s_con = _consider(ne, Nf_inv, full, idx, cov, consider, carried)
-        cov_f = np.zeros((M, M))
-        cov_f[np.ix_(idx, idx)] = sigma0 ** 2 * Nb_inv
-        infl = np.ones(M)
-        infl[idx] = np.sqrt(np.diag(cov)[idx] / np.maximum(np.diag(cov_f)[idx], 1e-300))
-        return Solution(delta, cov, cov_f, sigma0, ne.q, m, solved, J, infl, x_all[M:], s_model, s_rob,
-                        s_con)
+        return _solve_with_nuisances(ne, idx, fix_idx, fixed, prior, Nb_inv, robust_covariance,
+                                     consider, carried, solved)
+    return _solve_biases(ne, idx, fix_idx, fixed, Nb_inv, robust_covariance, consider, carried, solved)
+
+
+def _inverse(Nr):
+    """Inverse of a normal matrix through its correlation scaling; refuses singular ones."""
+    scale = np.sqrt(np.diag(Nr))
+    if np.any(scale <= 0):
+        raise DegenerateError("a solved parameter has no information (zero column of N); hold "
+                              "it fixed (--params)")
+    Ns = Nr / np.outer(scale, scale)
+    cond = np.linalg.cond(Ns)
+    if not np.isfinite(cond) or cond > 1e12:
+        raise DegenerateError(f"the normal matrix is singular (condition {cond:.3g}); hold more "
+                              "parameters fixed (--params)")
+    return np.linalg.inv(Ns) / np.outer(scale, scale)
+
+
+def _solve_with_nuisances(ne, idx, fix_idx, fixed, prior, Nb_inv, robust_covariance, consider,
+                          carried, solved) -> Solution:
+    """Habib Eq. 25, 28 on the biases and the nuisances with their prior precision ``Q``; the
+    covariance: model ``max(sigma0, 1)^2 (N + Q)^-1`` with per parameter the larger of its and
+    the cluster-robust sigma of the augmented system (see :func:`solve`)."""
+    P = ne.size
+    n_nui = P - M
+    m = idx.size
+    Q = None if prior is None else np.asarray(prior, float)
+    if Q is None or Q.shape not in ((n_nui,), (n_nui, n_nui)):
+        raise ValueError("prior weights (a vector) or a prior precision matrix are needed for "
+                         "every nuisance parameter")
+    if Q.ndim == 1:
+        Q = np.diag(Q)
+    full = np.concatenate([idx, M + np.arange(n_nui)])
+    Nf = ne.N[np.ix_(full, full)].copy()
+    Nf[m:, m:] += Q
+    bf = ne.b[full] - ne.N[np.ix_(full, fix_idx)] @ fixed[fix_idx]
+    Nf_inv = _inverse(Nf)
+    xf = Nf_inv @ bf
+    x_all = np.zeros(P)
+    x_all[:M] = fixed
+    x_all[full] = xf
+    # redundancy: q pairs + n_nui pseudo-observations - (m + n_nui) unknowns (Habib Eq. 28)
+    epe = ne.epe(x_all) + float(xf[m:] @ Q @ xf[m:])
+    sigma0 = float(np.sqrt(max(epe, 0.0) / (ne.q - m)))
+    delta = x_all[:M].copy()
+    model = max(sigma0, 1.0) ** 2 * Nf_inv[:m, :m]
+    sig = np.sqrt(np.diag(model))
+    s_model, s_rob = np.zeros(M), np.zeros(M)
+    s_model[idx] = sig
+    J = len(ne.scores)
+    if robust_covariance and J > m + 1:
+        # cluster-robust covariance of the augmented system: the scores of the pairs (per
+        # cluster, at the previous iteration's estimate) plus the prior's own information
+        meat = np.zeros((full.size, full.size))
+        for sc in ne.scores.values():
+            v = sc[full]
+            meat += np.outer(v, v)
+        meat *= J / (J - 1.0)
+        meat[m:, m:] += Q
+        sand = (Nf_inv @ meat @ Nf_inv)[:m, :m]
+        s_rob[idx] = np.sqrt(np.clip(np.diag(sand), 0, None))
+        sig = np.maximum(sig, s_rob[idx])
+    # the model's correlations (stable, positive definite) with the larger of both sigmas
+    ms = np.sqrt(np.diag(model))
+    cov = np.zeros((M, M))
+    cov[np.ix_(idx, idx)] = model / np.outer(ms, ms) * np.outer(sig, sig)
+    s_con = _consider(ne, Nf_inv, full, idx, cov, consider, carried)
+    cov_f = np.zeros((M, M))
+    cov_f[np.ix_(idx, idx)] = sigma0 ** 2 * Nb_inv
+    infl = np.ones(M)
+    infl[idx] = np.sqrt(np.diag(cov)[idx] / np.maximum(np.diag(cov_f)[idx], 1e-300))
+    return Solution(delta, cov, cov_f, sigma0, ne.q, m, solved, J, infl, x_all[M:], s_model, s_rob,
+                    s_con)
+
+
+def _solve_biases(ne, idx, fix_idx, fixed, Nb_inv, robust_covariance, consider, carried,
+                  solved) -> Solution:
+    """Habib Eq. 25, 26, 28 on the biases alone, with the cluster-robust (sandwich) covariance
+    of the module docstring, never below the formal one."""
+    m = idx.size
+    bb = ne.b[idx] - ne.N[np.ix_(idx, fix_idx)] @ fixed[fix_idx]
     xr = Nb_inv @ bb
     delta = fixed.copy()
     delta[idx] = xr
