@@ -554,3 +554,34 @@ def test_calibration_package_steps_are_public():
     for name in ("plan_pairs_and_tiles", "strip_geometry", "structural_rules", "choose_parameters",
                  "iteration_sums", "final_covariance"):
         assert callable(getattr(steps, name)), name
+
+
+def test_simulator_span_plans_and_crab():
+    """Issue 11 simulator span: the plans give the strip relations they are named after, and a
+    crab angle turns the aircraft's heading (the scanner) away from its track."""
+    import math
+
+    from lidarcal.pairs import relation
+    from lidarcal.simulate.flight import make_line
+    from lidarcal.simulate.plans import PLANS, span_settings
+    from lidarcal.simulate.run import resolve_settings
+
+    rels = {}
+    for plan in PLANS:
+        s = resolve_settings("small", span_settings(plan=plan, crab_deg=5.0, pitch_offset_deg=2.0,
+                                                    gnss_tau_s=2.0, height=1000, length=800))
+        hd = [math.radians(sp["heading_deg"]) for sp in s["strips"]]
+        rels[plan] = {relation(a, b) for i, a in enumerate(hd) for b in hd[i + 1:]}
+        assert s["gnss_tau_s"] == 2.0 and s["pitch_offset_deg"] == 2.0
+        assert {sp["height"] for sp in s["strips"]} == ({1000.0} if plan == "one_height" else {1000.0, 500.0})
+    assert rels["opposite"] == {"opposite", "same"} and "crossing" not in rels["habib"]
+    assert rels["crossing"] == {"crossing", "opposite"} or rels["crossing"] == {"crossing"}
+    s = resolve_settings("small", span_settings(plan="habib", crab_deg=6.0))
+    line = make_line(s["strips"][0], s, 45.0, 0.0, np.random.default_rng(0))
+    t = np.linspace(0.0, 5.0, 50)
+    _, _, _, yaw = line.exact_state(t)
+    track = math.atan2(line.direction[0], line.direction[1])
+    assert abs(np.degrees(np.mean(yaw) - track) - 6.0) < 0.5      # crab (wander averages out)
+    # the presets are unchanged: no crab by default
+    s0 = resolve_settings("small")
+    assert s0["crab_deg"] == 0.0 and all("crab_deg" not in sp for sp in s0["strips"])

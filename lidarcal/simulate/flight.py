@@ -3,6 +3,10 @@
 For each strip the aircraft flies a straight line (``heading_deg``: navigation azimuth,
 clockwise from grid north) at ``height`` m above the scene's base height and ``speed`` m/s.
 
+- **Crab** (``crab_deg``, per strip or for the mission; default 0): the aircraft's heading
+  minus its track, as when it flies into a cross wind; the scanner turns with the heading
+  while the line keeps its track, so the scan lines are not perpendicular to the flight line
+  (what the quasi-rigorous model of Habib Eq. 8 assumes). Pitch offset: ``pitch_offset_deg``.
 - **True motion**: the line plus a smooth lateral/vertical path wander, and roll, pitch and
   yaw (about the line heading) that wander by a few tenths of a degree. Both are sums of three
   sinusoids of random period and phase (standard deviation as configured), so they are exact
@@ -75,6 +79,7 @@ class Line:
     roll_w: np.ndarray
     pitch_w: np.ndarray
     yaw_w: np.ndarray
+    crab: float = 0.0        # heading minus track (rad): the aircraft points into the wind
     # recorded trajectory
     te: np.ndarray = None
     pos_rec: np.ndarray = None
@@ -130,7 +135,7 @@ class Line:
         pos[:, 2] = self.start[2] + up
         roll = _wander(self.roll_w, t)
         pitch = self.pitch0 + _wander(self.pitch_w, t)
-        yaw = self.heading + _wander(self.yaw_w, t)
+        yaw = self.heading + self.crab + _wander(self.yaw_w, t)
         return pos, roll, pitch, yaw
 
     def recorded_state(self, t):
@@ -161,6 +166,7 @@ def make_line(spec: dict, settings: dict, base: float, t0: float, rng: np.random
         roll_w=_wander_params(rng, math.radians(aw[0]), (4.0, 25.0)),
         pitch_w=_wander_params(rng, math.radians(aw[1]), (6.0, 30.0)),
         yaw_w=_wander_params(rng, math.radians(aw[2]), (8.0, 40.0)),
+        crab=math.radians(float(spec.get("crab_deg", settings.get("crab_deg", 0.0)))),
     )
     rate = float(settings["trajectory_rate_hz"])
     n = int(math.ceil((line.duration + 2 * lead) * rate)) + 1

@@ -45,6 +45,7 @@ _COMMON = {
     "beam_divergence_mrad": 0.33,
     "fov_deg": 50.0,
     "pitch_offset_deg": 0.0,
+    "crab_deg": 0.0,                            # heading minus track (a strip may set its own)
     "lever_arm_m": [0.0, 0.25, -0.40],          # nominal, laser frame (lateral, along, up)
     "attitude_wander_deg": [0.3, 0.2, 0.3],     # roll, pitch, yaw standard deviations
     "path_wander_m": [1.5, 0.8],                # lateral, vertical
