@@ -19,7 +19,7 @@ GNSS/INS errors, so its RMSE of every point's 3D error against the truth is the 
 
 Missions are cached in ``--work`` (default ``/tmp/lidarcal_robustness``), so a part can be
 rerun without simulating again. Variants: ``default`` (the engine defaults), ``plain``
-(``nuisance=False``).
+(``nuisance=False``), ``quasi`` (Habib Eq. 8 instead of the full attitude), ``quasi_plain``.
 """
 from __future__ import annotations
 
@@ -45,17 +45,17 @@ MATRIX = [
     ("D  habib forest short", S, dict(plan="habib", terrain="forest", gnss_tau_s=3.0, ins_tau_s=0.5,
                                       gnss_sigma_m=(0.02, 0.02))),
     ("opposite hills", L, dict(plan="opposite", terrain="hills", height=1000, length=1000,
-                               gnss_tau_s=30.0)),
-    ("crossing buildings", L, dict(plan="crossing", height=800, length=800, gnss_tau_s=10.0,
+                               gnss_tau_s=30.0, density=0.25)),
+    ("crossing buildings", L, dict(plan="crossing", height=600, length=600, gnss_tau_s=10.0,
                                    ins_tau_s=20.0)),
-    ("one_height 300 m tau0.5", S, dict(plan="one_height", height=300, length=500, gnss_tau_s=0.5,
+    ("one_height 300 m tau0.5", S, dict(plan="one_height", height=300, length=800, gnss_tau_s=0.5,
                                         ins_tau_s=0.5, gnss_sigma_m=(0.01, 0.015), ins_sigma_arcsec=(3, 6))),
     ("offset_opposite crab8", L, dict(plan="offset_opposite", crab_deg=8.0, gnss_tau_s=100.0,
                                       ins_tau_s=300.0)),
-    ("habib 2500 m", L, dict(plan="habib", height=2500, length=500, gnss_tau_s=30.0,
+    ("habib 2500 m", L, dict(plan="habib", height=2500, length=500, gnss_tau_s=30.0, density=0.1,
                              gnss_sigma_m=(0.05, 0.05), ins_sigma_arcsec=(20, 20))),
-    ("habib 5 km lines", L, dict(plan="habib", height=300, length=5000, gnss_tau_s=300.0,
-                                 ins_tau_s=300.0, points_per_strip=120_000)),
+    ("opposite 5 km lines", L, dict(plan="opposite", height=400, length=5000, gnss_tau_s=300.0,
+                                    ins_tau_s=300.0, density=0.15)),
     ("habib pitch3 hills", S, dict(plan="habib", terrain="hills", pitch_offset_deg=3.0, gnss_tau_s=5.0,
                                    ins_tau_s=5.0)),
     ("opposite short 5 cm", S, dict(plan="opposite", gnss_tau_s=1.0, ins_tau_s=1.0,
@@ -63,13 +63,15 @@ MATRIX = [
     ("crossing forest crab4", S, dict(plan="crossing", terrain="forest", crab_deg=4.0, gnss_tau_s=4.0,
                                       ins_tau_s=2.0)),
     ("diagonal hills pitch1", L, dict(plan="diagonal", terrain="hills", pitch_offset_deg=1.0,
-                                      gnss_tau_s=30.0, ins_tau_s=60.0, height=1200, length=1200)),
+                                      gnss_tau_s=30.0, ins_tau_s=60.0, height=1200, length=1200,
+                                      density=0.15)),
     ("one_height crab3 long", L, dict(plan="one_height", crab_deg=3.0, gnss_tau_s=60.0, ins_tau_s=60.0)),
     ("habib default model", L, dict(plan="habib")),
     ("offset_opposite short", S, dict(plan="offset_opposite", gnss_tau_s=2.0, ins_tau_s=2.0)),
 ]
 
-VARIANTS = {"default": {}, "plain": {"nuisance": False}}
+VARIANTS = {"default": {}, "plain": {"nuisance": False}, "quasi": {"attitude_model": "quasi"},
+            "quasi_plain": {"attitude_model": "quasi", "nuisance": False}}
 
 
 def parse_only(text, n):

@@ -86,6 +86,13 @@ def correction(geom, delta, S: float = 1.0) -> np.ndarray:
     lat = dX + z * dphi - np.sin(sb) * dr + z * beta * dS       # along u (lateral)
     along = dY - z * dw + x * dk                                  # along d (flight direction)
     up = dZ - x * dphi - np.cos(sb) * dr - x * beta * dS
+    if is_full(geom):      # full attitude: body-frame displacement rotated by R_att (NGA Eq. 3)
+        y = np.asarray(geom.y, float)
+        lat = lat - y * dk
+        up = up + y * dw
+        L, D, U = _rotation_columns(geom.roll, geom.pitch, geom.heading)
+        return (np.broadcast_to(lat, x.shape)[:, None] * L + np.broadcast_to(along, x.shape)[:, None] * D
+                + np.broadcast_to(up, x.shape)[:, None] * U)
     out = np.empty((x.size, 3))
     out[:, 0] = c * lat - s * along
     out[:, 1] = s * lat + c * along
@@ -101,3 +108,82 @@ def reconstruct(xyz, geom, delta, S: float = 1.0) -> np.ndarray:
 def to_display(name: str, value: float) -> float:
     """Value in report units: arc-seconds for the boresight angles, as stored otherwise."""
     return value / ARCSEC if name in ANGLE_PARAMS else value
+
+
+# --- full-attitude (rigorous) mode ----------------------------------------------------------
+# NGA.SIG.0004 Eq. 3 (docs/calibration.md, *Full-attitude mode*): X = P + R_att (R_bore r_laser
+# + lever). Linearised in the biases, the displacement of a point is R_att times the same
+# partials as Habib Eq. 8 written in the *laser (body) frame* (lateral-right, along, up): the
+# quasi-rigorous model is this one with R_att replaced by a rotation about the vertical by the
+# trajectory line's heading k (no roll, no pitch, no crab). With the recorded roll, pitch and
+# heading, crab angles, pitch offsets and bank no longer enter as model error.
+
+def _rotation_columns(roll, pitch, heading):
+    """The three columns (lateral, along, up; each (N, 3) in E, N, Up) of :func:`body_to_map`."""
+    r, p, h = (np.atleast_1d(np.asarray(v, float)) for v in (roll, pitch, heading))
+    cr, sr, cp, sp, ch, sh = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(h), np.sin(h)
+    # M_VER (platform -> NED) entries; the (lat, along, up) <-> (x, y, z) swap P is applied
+    # on both sides: R[i, j] = s_i s_j M[pi(i), pi(j)], pi = (1, 0, 2), s = (1, 1, -1)
+    m00, m01, m02 = ch * cp, ch * sp * sr - sh * cr, ch * sp * cr + sh * sr
+    m10, m11, m12 = sh * cp, sh * sp * sr + ch * cr, sh * sp * cr - ch * sr
+    m20, m21, m22 = -sp, cp * sr, cp * cr
+    lat = np.column_stack([m11, m01, -m21])
+    along = np.column_stack([m10, m00, -m20])
+    up = np.column_stack([-m12, -m02, m22])
+    return lat, along, up
+
+
+def body_to_map(roll, pitch, heading) -> np.ndarray:
+    """(N, 3, 3) rotations from the laser body frame (lateral-right, along, up) to the map
+    frame (E, N, Up): ``P M_VER P`` with ``M_VER = rot_z(heading) rot_y(pitch) rot_x(roll)``
+    (NGA Eq. 3, platform x forward, y right, z down; heading clockwise from grid north) and
+    ``P`` the axis swap between both frames (its own inverse, and NED<->ENU)."""
+    return np.stack(_rotation_columns(roll, pitch, heading), axis=2)
+
+
+def body_blocks(x, y, z, beta, S: float = 1.0) -> np.ndarray:
+    """(N, 3, 8) partials of the point in the laser body frame (lateral, along, up): Habib
+    Eq. 8 with k = 0 plus the terms of an along-track offset ``y`` (a boresight rotation
+    ``(dw, dphi, dk) x (x, y, z)``)."""
+    x = np.atleast_1d(np.asarray(x, float))
+    A = design_matrix(x, z, np.zeros_like(x), beta, S)
+    y = np.broadcast_to(np.asarray(y, float), x.shape)
+    A[:, 0, 5] = -y
+    A[:, 2, 3] = y
+    return A
+
+
+def design_matrix_full(x, y, z, beta, roll, pitch, heading, S: float = 1.0) -> np.ndarray:
+    """Full-attitude (rigorous) design blocks (N, 3, 8): ``R_att(roll, pitch, heading) @
+    body_blocks(x, y, z, beta)`` with x, y, z the point in the body frame (NGA Eq. 3),
+    written column by column (the body blocks are sparse)."""
+    x = np.atleast_1d(np.asarray(x, float))
+    z = np.atleast_1d(np.asarray(z, float))
+    y = np.broadcast_to(np.asarray(y, float), x.shape)
+    beta = np.atleast_1d(np.asarray(beta, float))
+    L, D, U = _rotation_columns(roll, pitch, heading)
+    sb = S * beta
+    A = np.empty((x.size, 3, 8))
+    A[:, :, 0] = L
+    A[:, :, 1] = D
+    A[:, :, 2] = U
+    A[:, :, 3] = -z[:, None] * D + y[:, None] * U
+    A[:, :, 4] = z[:, None] * L - x[:, None] * U
+    A[:, :, 5] = -y[:, None] * L + x[:, None] * D
+    A[:, :, 6] = -np.sin(sb)[:, None] * L - np.cos(sb)[:, None] * U
+    A[:, :, 7] = beta[:, None] * A[:, :, 4]
+    return A
+
+
+def is_full(geom) -> bool:
+    """True for a full-attitude geometry (:class:`lidarcal.calibration.attitude.AttitudeGeometry`)."""
+    return getattr(geom, "roll", None) is not None
+
+
+def design_blocks(geom, index=slice(None)) -> np.ndarray:
+    """The design blocks of the points ``index`` of ``geom``: full attitude when the geometry
+    carries it, else Habib Eq. 8."""
+    if is_full(geom):
+        return design_matrix_full(geom.x[index], geom.y[index], geom.z[index], geom.beta[index],
+                                  geom.roll[index], geom.pitch[index], geom.heading[index])
+    return design_matrix(geom.x[index], geom.z[index], geom.k[index], geom.beta[index])

@@ -585,3 +585,55 @@ def test_simulator_span_plans_and_crab():
     # the presets are unchanged: no crab by default
     s0 = resolve_settings("small")
     assert s0["crab_deg"] == 0.0 and all("crab_deg" not in sp for sp in s0["strips"])
+
+
+def test_full_attitude_partials_match_the_rigorous_forward_model():
+    """Full-attitude mode: the bias partials with the recorded roll, pitch and heading (NGA
+    Eq. 3 linearised) reproduce the simulator's forward model (true vs nominal sensor) to
+    second order at 3 deg bank/pitch and any heading, where Habib Eq. 8 (level platform,
+    heading from the track) is off by centimetres; ``correction`` agrees with the blocks."""
+    from lidarcal.biasmodel import body_to_map, correction, design_matrix, design_matrix_full
+    from lidarcal.calibration.attitude import AttitudeGeometry
+    from lidarcal.simulate.forward import forward_points
+    from lidarcal.simulate.run import habib_to_platform
+
+    rng = np.random.default_rng(1)
+    n = 3000
+    roll, pitch = np.radians(rng.uniform(-3, 3, (2, n)))
+    head = np.radians(rng.uniform(-180, 180, n))
+    enc = np.radians(rng.uniform(-25, 25, n))
+    rng_m = rng.uniform(300, 2500, n)
+    pos = rng.uniform(-100, 100, (n, 3))
+    lever = np.array([0.0, 0.25, -0.40])
+    delta = np.array([0.03, -0.02, 0.01, -29 * ARCSEC, -91 * ARCSEC, 40 * ARCSEC, 0.118, 1.04e-4])
+    dX, dY, dZ, dw, dphi, dk, dr, dS = delta
+    true = forward_points(rng_m, enc / (1 + dS), roll, pitch, head, pos, (-dphi, -dw, dk),
+                          habib_to_platform(lever - delta[:3]))
+    used = forward_points(rng_m + dr, enc, roll, pitch, head, pos, (0, 0, 0), habib_to_platform(lever))
+    R = body_to_map(roll, pitch, head)
+    p = np.einsum("nji,nj->ni", R, used - pos)
+    beta = np.arctan(p[:, 0] / p[:, 2])
+    A = design_matrix_full(p[:, 0], p[:, 1], p[:, 2], beta, roll, pitch, head)
+    shift = used - true
+    assert np.abs(shift).max() > 0.5
+    assert np.abs(shift - A @ delta).max() < 1e-3                    # second-order terms only
+    quasi = design_matrix(p[:, 0], p[:, 2], -head, beta) @ delta
+    assert np.abs(shift - quasi).max() > 0.03                          # level model: cm off
+    g = AttitudeGeometry(x=p[:, 0], z=p[:, 2], k=-head, beta=beta, range=rng_m, firing=pos, y=p[:, 1],
+                         roll=roll, pitch=pitch, heading=head)
+    np.testing.assert_allclose(correction(g, delta), A @ delta, atol=1e-12)
+    np.testing.assert_allclose(np.einsum("nij,nj->ni", R, p), used - pos, atol=1e-9)  # R orthonormal
+
+
+def test_full_attitude_mode_is_chosen_and_reported(small_mission):
+    """An SBET carries roll, pitch and heading: the calibration uses the full attitude and
+    says so; a position-only trajectory falls back to Habib Eq. 8."""
+    from lidarcal.calibration.attitude import choose_model
+
+    traj = small_mission.trajectory()
+    assert choose_model(traj)[0] == "full-attitude"
+    bare = Trajectory(time=traj.time, xyz=traj.xyz, time_system="adjusted")
+    kind, why = choose_model(bare)
+    assert kind == "quasi-rigorous" and "positions only" in why
+    with pytest.raises(InputError, match="roll, pitch and heading"):
+        choose_model(bare, "full")

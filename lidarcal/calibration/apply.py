@@ -9,11 +9,19 @@ import numpy as np
 
 from ..biasmodel import PARAM_NAMES, correction
 from ..errors import InputError
-from ..trajectory import Geometry, point_geometry
+from ..trajectory import point_geometry
+from .attitude import geometry
 from .options import DEFAULTS
 from .result import CalibrationResult
 
 M = len(PARAM_NAMES)
+
+
+def model_of(result) -> str:
+    """The bias model a calibration was made with: 'full-attitude' or 'quasi-rigorous' (files
+    written before the full-attitude mode hold no ``estimability.bias_model``: quasi)."""
+    bm = (result.estimability or {}).get("bias_model") or {}
+    return bm.get("kind", "quasi-rigorous")
 
 
 def fast_geometry(xyz, t, trajectory, dt: float = 0.5, step: float = 0.01, time_system=None,
@@ -75,7 +83,8 @@ def apply_calibration(strip, trajectory, result: CalibrationResult, dt: Optional
     (and the per-point :class:`lidarcal.trajectory.Geometry` when ``return_geometry``).
 
     ``correction = A(x, z, k, beta) @ delta_hat`` with x, z, k, beta from the trajectory
-    (conventions Section 1, :func:`fast_geometry`); ``xyz_corrected = xyz - correction``.
+    (conventions Section 1, :func:`fast_geometry`), or the full-attitude geometry when the
+    calibration used it (:func:`model_of`); ``xyz_corrected = xyz - correction``.
     The points are processed in chunks of ``chunk`` on ``workers`` threads (numpy releases the
     GIL; the result does not depend on either).
 
@@ -90,6 +99,10 @@ def apply_calibration(strip, trajectory, result: CalibrationResult, dt: Optional
     """
     if dt is None:
         dt = float(result.options.get("dt", DEFAULTS["dt"]))
+    kind = model_of(result)
+    if kind == "full-attitude" and not trajectory.has_attitude:
+        raise InputError("this calibration was made with the full-attitude model (the trajectory had roll, "
+                         "pitch and heading); apply it with a trajectory that carries them (the SBET)")
     xyz_in, t = strip.xyz, strip.require_time()
     trajectory.check_covers(t, time_system=strip.time_system)
     trajectory._sample_lines(dt)            # the local lines, fitted once before the threads
@@ -103,7 +116,7 @@ def apply_calibration(strip, trajectory, result: CalibrationResult, dt: Optional
 
     def _part(a):
         b = min(a + chunk, n)
-        g = point_geometry(xyz_in[a:b], t[a:b], trajectory, dt=dt, check=False)
+        g = geometry(kind, xyz_in[a:b], t[a:b], trajectory, dt=dt)
         c = correction(g, result.delta)
         if trajectory_errors:
             e = trajectory_error_at(result, t[a:b])
@@ -123,7 +136,7 @@ def apply_calibration(strip, trajectory, result: CalibrationResult, dt: Optional
         for a in starts:
             _part(a)
     if return_geometry:
-        geom = Geometry.concatenate(geoms[a] for a in sorted(geoms)) if geoms else \
-            point_geometry(xyz_in, t, trajectory, dt=dt, check=False)
+        geom = type(next(iter(geoms.values()))).concatenate(geoms[a] for a in sorted(geoms)) if geoms else \
+            geometry(kind, xyz_in, t, trajectory, dt=dt)
         return out, corr, geom
     return out, corr

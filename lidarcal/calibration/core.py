@@ -12,6 +12,7 @@ from ..adjustment import robust_scale, solve
 from ..biasmodel import PARAM_NAMES
 from ..errors import DegenerateError, InputError
 from ..progress import check, tick
+from .attitude import choose_model
 from .nuisance import error_model, nuisance_layout, nuisance_prior
 from .options import _options, _select_params
 from .result import CalibrationResult
@@ -65,9 +66,13 @@ def calibrate(strips, trajectory, control=None, pairs="auto", params=None, progr
     pair_list = plan.pairs
     t_pairs = time.perf_counter() - t_start
 
-    # step 2: the points used and their geometry (conventions Section 1)
+    # step 2: the bias model and the geometry of the points used (conventions Section 1;
+    # full attitude, NGA Eq. 3, when the trajectory carries it)
     tick(progress, 0.02, "geometry")
-    data, near_local = strip_geometry(strips, trajectory, control, plan, names, opts, cancel)
+    model_kind, model_reason = choose_model(trajectory, opts["attitude_model"])
+    log.info("bias model: %s (%s)", model_kind, model_reason)
+    data, near_local = strip_geometry(strips, trajectory, control, plan, names, opts, cancel,
+                                      kind=model_kind)
     has_vctrl = control is not None
     t_geom = time.perf_counter() - t_start - t_pairs
 
@@ -149,13 +154,13 @@ def calibrate(strips, trajectory, control=None, pairs="auto", params=None, progr
     control_out = control_summary(sums.ctrl_info, first_groups, ne_total, delta) if has_vctrl else None
     return build_result(delta, sol, est, solved, forced, opts, pairs, names, strips, data, control,
                         strip_nodes, n_node, pairs_out, control_out, warnings, it, converged, history,
-                        {"calibrate_s": time.perf_counter() - t_start, "pairs_and_tiles_s": t_pairs,
+                        {"kind": model_kind, "reason": model_reason}, {"calibrate_s": time.perf_counter() - t_start, "pairs_and_tiles_s": t_pairs,
                          "geometry_s": t_geom, "iterations_s": t_iter})
 
 
 def build_result(delta, sol, est, solved, forced, opts, pairs, names, strips, data, control,
                  strip_nodes, n_node, pairs_out, control_out, warnings, it, converged, history,
-                 timings) -> CalibrationResult:
+                 bias_model, timings) -> CalibrationResult:
     """Step 7: status and reasons of every parameter, the estimability report, the estimated
     trajectory errors, the options as used; a :class:`CalibrationResult`."""
     status = {name: ("estimated" if solved[j] else "fixed") for j, name in enumerate(PARAM_NAMES)}
@@ -168,7 +173,7 @@ def build_result(delta, sol, est, solved, forced, opts, pairs, names, strips, da
                     "clusters": sol.clusters, "sigma_inflation": sol.inflation.tolist(),
                     "sigma_model": sol.sigma_model.tolist(), "sigma_cluster_robust": sol.sigma_robust.tolist(),
                     "sigma_consider": sol.sigma_consider.tolist(),
-                    "nuisance": bool(opts["nuisance"])}
+                    "nuisance": bool(opts["nuisance"]), "bias_model": dict(bias_model)}
     if opts["nuisance"]:
         means, traj_errors = trajectory_error_entries(sol, data, names, strip_nodes, n_node)
         estimability["strip_errors"] = means

@@ -13,7 +13,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ..adjustment import NormalEquations, tukey_weights
-from ..biasmodel import PARAM_NAMES, design_matrix
+from ..biasmodel import PARAM_NAMES, design_blocks
 from ..correspondence import point_to_patch, triangulate
 
 from .nuisance import NUISANCE_NAMES  # noqa: F401  (order of the nuisance columns)
@@ -167,8 +167,8 @@ def _pair_tile_task(sa: _StripData, sb: _StripData, ca, cb, tile, cache: _TileCa
     ia = la[cor.idx_a]
     ib = lb[cache.tin_idx[cor.idx_b]]
     ga, gb = sa.geom, sb.geom
-    AA = design_matrix(ga.x[ia], ga.z[ia], ga.k[ia], ga.beta[ia])
-    AB = design_matrix(gb.x[ib], gb.z[ib], gb.k[ib], gb.beta[ib])
+    AA = design_blocks(ga, ia)      # Habib Eq. 8, or the full attitude (calibration/attitude.py)
+    AB = design_blocks(gb, ib)
     gA = np.einsum("nij,ni->nj", AA, cor.normal)
     gB = np.einsum("nij,ni->nj", AB, cor.normal)
     g = gA - gB                                                     # Habib Eq. 11, along n
@@ -214,7 +214,7 @@ def _control_task(si: int, sd: _StripData, cs, ctrl_xyz, near_local, delta, scal
         return None
     ib = near_local[cor.idx_b]
     gg = sd.geom
-    AB = design_matrix(gg.x[ib], gg.z[ib], gg.k[ib], gg.beta[ib])
+    AB = design_blocks(gg, ib)
     gB = np.einsum("nij,ni->nj", AB, cor.normal)
     g = -gB                                                         # Habib Eq. 12, along n
     l = np.einsum("ni,ni->n", ctrl_xyz[cor.idx_a] - cor.anchor, cor.normal)

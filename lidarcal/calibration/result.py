@@ -90,7 +90,9 @@ class CalibrationResult:
                 params[name]["reason"] = self.reasons.get(name, "held fixed")
         return {
             "software": "lidarcal", "version": self.version, "kind": "calibration",
-            "model": "Habib et al. 2011 quasi-rigorous (Eq. 8, 25, 26, 28)",
+            "model": ("NGA Eq. 3 full-attitude partials with Habib et al. 2011 (Eq. 25, 26, 28)"
+                      if (self.estimability or {}).get("bias_model", {}).get("kind") == "full-attitude"
+                      else "Habib et al. 2011 quasi-rigorous (Eq. 8, 25, 26, 28)"),
             "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
             "parameters": params,
             "parameter_order": list(PARAM_NAMES),

@@ -29,6 +29,7 @@ from ..errors import DegenerateError, InputError
 from ..pairs import parse_pairs, relation
 from ..progress import check, tick
 from ..trajectory import point_geometry
+from . import attitude
 from .nuisance import NUISANCE_NAMES
 from .observations import (_choose_tiles, _control_task, _eligible, _Pair, _pair_tile_task, _StripData,
                            _TileCache)
@@ -104,9 +105,11 @@ def plan_pairs_and_tiles(strips, trajectory, control, pairs, opts, rng, cancel=N
     return Plan(pair_list, headings, skipped, ctrl_ok)
 
 
-def strip_geometry(strips, trajectory, control, plan: Plan, names, opts, cancel=None):
+def strip_geometry(strips, trajectory, control, plan: Plan, names, opts, cancel=None,
+                   kind: str = "quasi-rigorous"):
     """Conventions Section 1 geometry (x, z, k, beta of Habib Eq. 8) of the points used by
-    the tiles and near the control, from the local trajectory line (``dt``).
+    the tiles and near the control, from the local trajectory line (``dt``); for ``kind``
+    'full-attitude' the body-frame geometry of :mod:`lidarcal.calibration.attitude`.
 
     Returns ``(data, near_local)``: one :class:`_StripData` per strip and, per strip, the
     local indices of its points near a control point (None without control)."""
@@ -128,9 +131,9 @@ def strip_geometry(strips, trajectory, control, plan: Plan, names, opts, cancel=
         check(cancel)
         u = np.unique(np.concatenate(used[i])) if used[i] else np.zeros(0, np.int64)
         if u.size:
-            geom = point_geometry(s.xyz[u], s.gps_time[u], trajectory, dt=opts["dt"], check=False)
+            geom = attitude.geometry(kind, s.xyz[u], s.gps_time[u], trajectory, dt=opts["dt"])
         else:
-            geom = point_geometry(s.xyz[:1], s.gps_time[:1], trajectory, dt=opts["dt"], check=False)
+            geom = attitude.geometry(kind, s.xyz[:1], s.gps_time[:1], trajectory, dt=opts["dt"])
             u = np.zeros(1, np.int64)
         data.append(_StripData(names[i], s.xyz[u], s.gps_time[u], geom, plan.headings[i], u))
     near_local = [None if ctrl_near[i] is None else data[i].local(ctrl_near[i]) for i in range(n)]

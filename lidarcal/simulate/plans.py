@@ -9,16 +9,15 @@
   (laterally offset opposite pairs), ``diagonal`` (an offset opposite pair, a crossing line and
   a diagonal one), ``one_height`` (the Habib plan flown at one height);
 - a flying ``height`` (m above ground; the second height of a plan is half of it, at least
-  300 m) and a line ``length`` (m);
+  150 m) and a line ``length`` (m);
 - a **terrain** (:data:`TERRAINS`): ``buildings`` (flat with buildings), ``hills``, ``forest``;
 - a **crab** angle (heading minus track, deg) and a **pitch offset** (deg);
 - GNSS/INS errors: first-order Gauss-Markov, ``gnss_sigma_m`` (horizontal, vertical) with
   correlation time ``gnss_tau_s``, ``ins_sigma_arcsec`` (roll/pitch, heading) with ``ins_tau_s``.
 
-The density of every strip is chosen so that it holds about ``points_per_strip`` pulses, but
-never below ``min_density`` pulses/m^2 (correspondences need a few metres point spacing)
-(small missions for the robustness matrix, benchmarks/robustness_calibration.py); the scene
-covers all strips. The presets are unchanged: nothing here is used unless asked for.
+Every strip has ``density`` pulses/m^2 (0.5 by default: small missions that still hold the
+roof planes the planimetric biases need)
+for the robustness matrix (benchmarks/robustness_calibration.py); the scene covers all strips. The presets are unchanged: nothing here is used unless asked for.
 """
 from __future__ import annotations
 
@@ -29,16 +28,16 @@ from ..errors import InputError
 PLANS = ("habib", "opposite", "crossing", "offset_opposite", "diagonal", "one_height")
 TERRAINS = {
     # relief (m), buildings and trees per km^2
-    "buildings": (2.0, 80.0, 100.0),
-    "hills": (40.0, 10.0, 200.0),
-    "forest": (8.0, 10.0, 3000.0),
+    "buildings": (10.0, 250.0, 150.0),
+    "hills": (40.0, 60.0, 300.0),
+    "forest": (10.0, 60.0, 3000.0),
 }
 
 
 def _lines(plan: str, height: float, length: float, swath_of):
     """(heading_deg, height, lateral offset m, along offset m) of every line of ``plan``."""
     h1 = float(height)
-    h2 = max(300.0, 0.5 * h1)
+    h2 = max(150.0, 0.5 * h1)
     s1, s2 = swath_of(h1), swath_of(h2)
     if plan == "habib":
         return [(0.0, h1, 0.0), (180.0, h1, 0.0), (0.0, h2, 0.0), (180.0, h2, 0.0),
@@ -57,11 +56,11 @@ def _lines(plan: str, height: float, length: float, swath_of):
     raise InputError(f"unknown flight plan {plan!r}; choose from {', '.join(PLANS)}")
 
 
-def span_settings(plan: str = "habib", height: float = 600.0, length: float = 600.0,
+def span_settings(plan: str = "habib", height: float = 600.0, length: float = 400.0,
                   terrain: str = "buildings", crab_deg: float = 0.0, pitch_offset_deg: float = 0.0,
                   gnss_sigma_m=(0.02, 0.03), gnss_tau_s: float = 30.0, ins_sigma_arcsec=(5.4, 10.8),
-                  ins_tau_s: float = 60.0, points_per_strip: float = 60_000, speed: float = 60.0,
-                  fov_deg: float = 50.0, n_control: int = 12, min_density: float = 0.2) -> dict:
+                  ins_tau_s: float = 60.0, density: float = 0.5, speed: float = 60.0,
+                  fov_deg: float = 50.0, n_control: int = 12) -> dict:
     """Settings (overrides of the ``small`` preset) of one mission of the span (module docstring).
 
     Lines are centred on the scene; a line's lateral offset is to the right of heading 0 (east).
@@ -77,9 +76,18 @@ def span_settings(plan: str = "habib", height: float = 600.0, length: float = 60
         return 2.0 * h * math.tan(half)
 
     lines = _lines(plan, height, length, swath_of)
-    reach = max(abs(off) + 0.5 * swath_of(h) for _, h, off in lines)
-    side = max(float(length), 2.0 * reach) + 40.0
-    cx = cy = side / 2.0
+    # the scene: the bounding box of every line's footprint (plus a margin), lines centred
+    corners = []
+    for hd, h, off in lines:
+        k = math.radians(hd)
+        d, r = (math.sin(k), math.cos(k)), (math.cos(k), -math.sin(k))
+        sgn = 1.0 if hd < 90.0 or hd >= 270.0 else -1.0
+        for a in (-0.5 * float(length), 0.5 * float(length)):
+            for b in (sgn * off - 0.5 * swath_of(h), sgn * off + 0.5 * swath_of(h)):
+                corners.append((a * d[0] + b * r[0], a * d[1] + b * r[1]))
+    wx = 2.0 * max(abs(c[0]) for c in corners) + 40.0
+    wy = 2.0 * max(abs(c[1]) for c in corners) + 40.0
+    cx, cy = wx / 2.0, wy / 2.0
     strips = []
     for i, (hd, h, off) in enumerate(lines):
         k = math.radians(hd)
@@ -87,16 +95,16 @@ def span_settings(plan: str = "habib", height: float = 600.0, length: float = 60
         # the lateral offset is measured to the east for heading 0 (and mirrored for 180)
         sgn = 1.0 if hd < 90.0 or hd >= 270.0 else -1.0
         c = [cx + sgn * off * right[0], cy + sgn * off * right[1]]
-        dens = max(min_density, points_per_strip / (swath_of(h) * float(length)))
+        dens = float(density)
         strips.append({"id": i + 1, "center": c, "heading_deg": hd, "length": float(length),
                        "height": float(h), "speed": float(speed), "density": round(dens, 4),
                        "crab_deg": float(crab_deg) * (1.0 if i % 2 == 0 else -1.0)})
     relief, bld, trees = TERRAINS[terrain]
-    km2 = side * side / 1e6
+    km2 = wx * wy / 1e6
     gs = (float(gnss_sigma_m[0]), float(gnss_sigma_m[0]), float(gnss_sigma_m[1]))
     rp, hd = (float(v) / 3600.0 for v in ins_sigma_arcsec)
     return {
-        "extent": [0.0, 0.0, side, side], "relief_m": relief,
+        "extent": [0.0, 0.0, wx, wy], "relief_m": relief,
         "n_buildings": int(round(bld * km2)), "n_trees": int(round(trees * km2)),
         "n_control": int(n_control), "fov_deg": float(fov_deg),
         "pitch_offset_deg": float(pitch_offset_deg), "crab_deg": 0.0,
