@@ -637,3 +637,27 @@ def test_full_attitude_mode_is_chosen_and_reported(small_mission):
     assert kind == "quasi-rigorous" and "positions only" in why
     with pytest.raises(InputError, match="roll, pitch and heading"):
         choose_model(bare, "full")
+
+
+def test_nuisance_guard_flags_a_bias_the_error_model_moved():
+    """Guard (issue 11): a bias the nuisance model moved by more than one reported sigma from
+    the plain weighted solution of the same normal equations is warned about (closed form)."""
+    from lidarcal.adjustment import NormalEquations
+    from lidarcal.calibration.steps import nuisance_guard
+
+    P = 8 + 6
+    N = np.eye(P) * 4.0
+    b = np.arange(P, dtype=float)                 # plain solution: b / 4
+    ne = NormalEquations(N=N, b=b, q=1000)
+    solved = np.ones(8, bool)
+    solved[2] = False
+    plain = b[:8] / 4.0
+    cov = np.eye(8) * 0.01                        # sigma 0.1
+    delta = plain.copy()
+    delta[2] = 0.0
+    delta[5] += 0.25                              # 2.5 sigma from plain
+    delta[0] -= 0.05                              # 0.5 sigma: fine
+    info, warns = nuisance_guard(ne, solved, delta, cov, {"guard_sigma": 1.0})
+    assert abs(info["dk"]["shift_sigma"] - 2.5) < 1e-9 and abs(info["dX"]["plain"] - plain[0]) < 1e-12
+    assert len(warns) == 1 and warns[0].startswith("dk:") and "+2.5 sigma" in warns[0]
+    assert "dZ" not in info

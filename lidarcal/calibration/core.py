@@ -17,8 +17,8 @@ from .nuisance import error_model, nuisance_layout, nuisance_prior
 from .options import _options, _select_params
 from .result import CalibrationResult
 from .steps import (Workspace, check_sums, choose_parameters, control_summary, correlation_warnings,
-                    final_covariance, iteration_sums, pair_summaries, plan_pairs_and_tiles,
-                    strip_geometry, structural_rules, trajectory_error_entries)
+                    final_covariance, iteration_sums, nuisance_guard, pair_summaries,
+                    plan_pairs_and_tiles, strip_geometry, structural_rules, trajectory_error_entries)
 
 log = logging.getLogger(__name__)
 M = len(PARAM_NAMES)
@@ -147,6 +147,13 @@ def calibrate(strips, trajectory, control=None, pairs="auto", params=None, progr
     # step 6: the reported covariance
     sol.covariance = final_covariance(sol, prior, opts, n, solved)
     warnings.extend(correlation_warnings(sol.covariance, solved, opts["corr_warn"]))
+    guard = {}
+    if opts["nuisance"]:
+        # guard: where the nuisance model moves a bias by more than a sigma from the plain solution
+        guard, guard_warn = nuisance_guard(sums.ne, solved, delta, sol.covariance, opts)
+        for w in guard_warn:
+            log.warning(w)
+        warnings.extend(guard_warn)
 
     # step 7: the result
     ne_total = sums.ne
@@ -154,13 +161,13 @@ def calibrate(strips, trajectory, control=None, pairs="auto", params=None, progr
     control_out = control_summary(sums.ctrl_info, first_groups, ne_total, delta) if has_vctrl else None
     return build_result(delta, sol, est, solved, forced, opts, pairs, names, strips, data, control,
                         strip_nodes, n_node, pairs_out, control_out, warnings, it, converged, history,
-                        {"kind": model_kind, "reason": model_reason}, {"calibrate_s": time.perf_counter() - t_start, "pairs_and_tiles_s": t_pairs,
+                        {"kind": model_kind, "reason": model_reason}, guard, {"calibrate_s": time.perf_counter() - t_start, "pairs_and_tiles_s": t_pairs,
                          "geometry_s": t_geom, "iterations_s": t_iter})
 
 
 def build_result(delta, sol, est, solved, forced, opts, pairs, names, strips, data, control,
                  strip_nodes, n_node, pairs_out, control_out, warnings, it, converged, history,
-                 bias_model, timings) -> CalibrationResult:
+                 bias_model, guard, timings) -> CalibrationResult:
     """Step 7: status and reasons of every parameter, the estimability report, the estimated
     trajectory errors, the options as used; a :class:`CalibrationResult`."""
     status = {name: ("estimated" if solved[j] else "fixed") for j, name in enumerate(PARAM_NAMES)}
@@ -174,6 +181,8 @@ def build_result(delta, sol, est, solved, forced, opts, pairs, names, strips, da
                     "sigma_model": sol.sigma_model.tolist(), "sigma_cluster_robust": sol.sigma_robust.tolist(),
                     "sigma_consider": sol.sigma_consider.tolist(),
                     "nuisance": bool(opts["nuisance"]), "bias_model": dict(bias_model)}
+    if guard:
+        estimability["plain_solution"] = guard
     if opts["nuisance"]:
         means, traj_errors = trajectory_error_entries(sol, data, names, strip_nodes, n_node)
         estimability["strip_errors"] = means

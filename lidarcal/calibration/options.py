@@ -51,6 +51,7 @@ DEFAULTS = {
     "dr_from_strips": False,     # Habib 2.2 remark 2: strips barely see dr; take it from control
     "vertical_sigma_m": 0.03,    # without it: GNSS vertical error per strip, added to dr/dZ
     "consider_sigma": {"dZ": 0.01, "dr": 0.10},  # a-priori sigmas of parameters held fixed
+    "guard_sigma": 1.0,          # warn where the nuisances move a bias > this many sigma from plain
     "attitude_model": "auto",    # 'auto' | 'full' | 'quasi': bias partials (calibration/attitude.py)
 }
 

@@ -17,7 +17,7 @@ from __future__ import annotations
 import concurrent.futures as cf
 import logging
 from dataclasses import dataclass, field
-from typing import Dict, List, Optional
+from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -372,3 +372,29 @@ def trajectory_error_entries(sol, data, names, strip_nodes, n_node):
                 "values": nu[o:o + k].tolist()}
                for i, (o, k, step) in enumerate(strip_nodes)]
     return means, entries
+
+
+def nuisance_guard(ne: NormalEquations, solved, delta, cov, opts) -> Tuple[dict, List[str]]:
+    """Issue 11 guard: the plain weighted solution of the same pairs and weights (Habib Eq. 25
+    on the biases alone, no nuisances) and how far the nuisance model moved each bias from it,
+    in reported sigmas. Where it moved one by more than ``guard_sigma`` (1), the error-model
+    choice decides the estimate: that is warned about (the warning is in the report)."""
+    idx = np.flatnonzero(solved)
+    fix = np.flatnonzero(~np.asarray(solved, bool))
+    Nb = ne.N[np.ix_(idx, idx)]
+    bb = ne.b[idx] - ne.N[np.ix_(idx, fix)] @ np.zeros(fix.size)
+    try:
+        xp = np.linalg.solve(Nb, bb)
+    except np.linalg.LinAlgError:
+        return {}, []
+    sig = np.sqrt(np.clip(np.diag(cov), 0, None))[idx]
+    out, warns = {}, []
+    for i, j in enumerate(idx):
+        shift = float((delta[j] - xp[i]) / sig[i]) if sig[i] > 0 else 0.0
+        out[PARAM_NAMES[j]] = {"plain": float(xp[i]), "shift_sigma": shift}
+        if abs(shift) > float(opts.get("guard_sigma", 1.0)):
+            warns.append(f"{PARAM_NAMES[j]}: the GNSS/INS error model (nuisances) moved the estimate by "
+                         f"{shift:+.1f} sigma from the plain weighted solution of the same pairs; the error "
+                         "model decides this bias: check --gnss-tau/--ins-tau against the trajectory report, "
+                         "or compare with --option nuisance=False")
+    return out, warns
