@@ -661,3 +661,34 @@ def test_nuisance_guard_flags_a_bias_the_error_model_moved():
     assert abs(info["dk"]["shift_sigma"] - 2.5) < 1e-9 and abs(info["dX"]["plain"] - plain[0]) < 1e-12
     assert len(warns) == 1 and warns[0].startswith("dk:") and "+2.5 sigma" in warns[0]
     assert "dZ" not in info
+
+
+def test_estimated_error_model_sees_the_simulated_process():
+    """The error model read from nuisance series: a Gauss-Markov series drawn with the prior's
+    own sigma and tau gives variance factor ~1 and its correlation time back; a series 4x too
+    large gives ~16 (closed form, many strips)."""
+    from lidarcal.calibration.nuisance import estimated_error_model
+    from lidarcal.simulate.flight import gauss_markov
+
+    rng = np.random.default_rng(4)
+    k, step, n_strips = 12, 3.0, 200
+    sig = np.array([0.02, 0.02, 0.03, 1e-5, 1e-5, 2e-5])
+    taus = [30.0] * 3 + [60.0] * 3
+    x = np.zeros((k * n_strips, 6))
+    for i in range(n_strips):
+        for c in range(6):
+            x[i * k:(i + 1) * k, c] = gauss_markov(rng, k, step, sig[c], taus[c])
+    nodes = [(i * k, k, step) for i in range(n_strips)]
+    seen = estimated_error_model(x.ravel(), nodes, sig, taus)
+    assert abs(seen["shift_X"]["variance_factor"] - 1.0) < 0.15
+    assert abs(seen["heading"]["rms"] - 2e-5 / ARCSEC) / (2e-5 / ARCSEC) < 0.15
+    seen4 = estimated_error_model(4.0 * x.ravel(), nodes, sig, taus)
+    assert 12.0 < seen4["shift_Y"]["variance_factor"] < 20.0
+    # correlation time: lag-one correlation of mean-removed short series is biased low; it
+    # still tells 30 s from 3 s
+    short = np.zeros_like(x)
+    for i in range(n_strips):
+        short[i * k:(i + 1) * k, 0] = gauss_markov(rng, k, step, sig[0], 3.0)
+    t_long = seen["shift_X"]["implied_tau_s"] or np.inf
+    t_short = estimated_error_model(short.ravel(), nodes, sig, taus)["shift_X"]["implied_tau_s"]
+    assert t_short < 5.0 < t_long

@@ -13,7 +13,7 @@ from ..biasmodel import PARAM_NAMES
 from ..errors import DegenerateError, InputError
 from ..progress import check, tick
 from .attitude import choose_model
-from .nuisance import error_model, nuisance_layout, nuisance_prior
+from .nuisance import error_model, estimated_error_model, nuisance_layout, nuisance_prior
 from .options import _options, _select_params
 from .result import CalibrationResult
 from .steps import (Workspace, check_sums, choose_parameters, control_summary, correlation_warnings,
@@ -84,8 +84,8 @@ def calibrate(strips, trajectory, control=None, pairs="auto", params=None, progr
     P = M + (6 * n_node if opts["nuisance"] else 0)
     prior = None
     if opts["nuisance"]:
-        sig, taus = error_model(opts, has_vctrl)
-        prior = nuisance_prior(strip_nodes, n_node, sig, taus)
+        nui_sig, nui_tau = error_model(opts, has_vctrl)
+        prior = nuisance_prior(strip_nodes, n_node, nui_sig, nui_tau)
 
     # consider parameters: what a parameter held fixed may be off by (decision: the in-situ
     # lever arm dZ to ~1 cm; a range bias without control, Habib found 0.118 m); its possible
@@ -149,8 +149,19 @@ def calibrate(strips, trajectory, control=None, pairs="auto", params=None, progr
     warnings.extend(correlation_warnings(sol.covariance, solved, opts["corr_warn"]))
     guard = {}
     if opts["nuisance"]:
+        # the error model the nuisances show, next to their prior (diagnostic, reported)
+        seen = estimated_error_model(sol.nuisance, strip_nodes, nui_sig, nui_tau)
+        guard["error_model"] = seen
+        loose = [f"{k} ({v['variance_factor']:.0f}x)" for k, v in seen.items() if v["variance_factor"] > 9.0]
+        if loose:
+            msg = ("the estimated GNSS/INS errors exceed their prior (variance factor above 9: "
+                   + ", ".join(loose) + "): the nuisances take up a signal the error model does not expect "
+                   "(a bias they cannot be told from, or a wrong --gnss-*/--ins-* model)")
+            log.warning(msg)
+            warnings.append(msg)
         # guard: where the nuisance model moves a bias by more than a sigma from the plain solution
-        guard, guard_warn = nuisance_guard(sums.ne, solved, delta, sol.covariance, opts)
+        plain, guard_warn = nuisance_guard(sums.ne, solved, delta, sol.covariance, opts)
+        guard["plain_solution"] = plain
         for w in guard_warn:
             log.warning(w)
         warnings.extend(guard_warn)
@@ -181,8 +192,7 @@ def build_result(delta, sol, est, solved, forced, opts, pairs, names, strips, da
                     "sigma_model": sol.sigma_model.tolist(), "sigma_cluster_robust": sol.sigma_robust.tolist(),
                     "sigma_consider": sol.sigma_consider.tolist(),
                     "nuisance": bool(opts["nuisance"]), "bias_model": dict(bias_model)}
-    if guard:
-        estimability["plain_solution"] = guard
+    estimability.update(guard)      # plain_solution (guard) and error_model (as estimated)
     if opts["nuisance"]:
         means, traj_errors = trajectory_error_entries(sol, data, names, strip_nodes, n_node)
         estimability["strip_errors"] = means

@@ -91,3 +91,41 @@ def nuisance_prior(strip_nodes, n_node: int, sig, taus) -> np.ndarray:
             else:   # sigma 0: that error is not a nuisance (held at zero)
                 prior[ix, ix] = 1e16
     return prior
+
+
+def estimated_error_model(nuisance: np.ndarray, strip_nodes, sig, taus) -> dict:
+    """The GNSS/INS error model seen in the estimated nuisances, next to the prior (issue 11).
+
+    Per component (shift E, N, U; pitch, roll, heading): the RMS of the estimated node values
+    and the variance factor ``x^T Q x / n`` of the component's prior (Helmert's estimate
+    without the redundancy correction: about 1 or below when the errors fit the prior, well
+    above 1 when the nuisances take up a signal the prior does not expect, e.g. a bias they
+    cannot be told from); and the lag-one correlation of the node series over all strips,
+    with the correlation time it implies (``-step / ln rho``). Diagnostic only: the prior is
+    not changed (docs/calibration.md, *Robustness matrix*, why).
+    """
+    x = np.asarray(nuisance, float).reshape(-1, 6)
+    out = {}
+    for c, name in enumerate(NUISANCE_NAMES):
+        if not sig[c] > 0:
+            continue
+        q, n, num, den, steps = 0.0, 0, 0.0, 0.0, []
+        for o, k, step in strip_nodes:
+            v = x[o:o + k, c]
+            q += float(v @ gauss_markov_precision(k, step, sig[c], taus[c]) @ v)
+            n += k
+            if k > 2:
+                u = v - v.mean()
+                num += float(u[1:] @ u[:-1])
+                den += float(u @ u)
+                steps.append(step)
+        rho = num / den if den > 0 else float("nan")
+        tau = float(-np.mean(steps) / np.log(rho)) if steps and 0 < rho < 1 else float("nan")
+        unit = 1.0 if c < 3 else 180.0 * 3600.0 / np.pi      # m, or arc-seconds for the angles
+        out[name] = {"prior_sigma": float(sig[c] * unit), "prior_tau_s": float(taus[c]),
+                     "rms": float(np.sqrt(np.mean(x[:, c] ** 2)) * unit),
+                     "variance_factor": q / max(n, 1),
+                     "lag1_correlation": rho if np.isfinite(rho) else None,
+                     "implied_tau_s": tau if np.isfinite(tau) else None,
+                     "unit": "m" if c < 3 else "arcsec"}
+    return out
