@@ -68,6 +68,10 @@ MATRIX = [
     ("one_height crab3 long", L, dict(plan="one_height", crab_deg=3.0, gnss_tau_s=60.0, ins_tau_s=60.0)),
     ("habib default model", L, dict(plan="habib")),
     ("offset_opposite short", S, dict(plan="offset_opposite", gnss_tau_s=2.0, ins_tau_s=2.0)),
+    ("A  habib short 1.5 km lines", S, dict(plan="habib", length=1500, density=0.25, gnss_tau_s=2.0,
+                                           ins_tau_s=1.0)),
+    ("C  habib long crab6 1.5 km", L, dict(plan="habib", length=1500, density=0.25, crab_deg=6.0,
+                                          gnss_tau_s=60.0, ins_tau_s=120.0)),
 ]
 
 VARIANTS = {"default": {}, "plain": {"nuisance": False}, "quasi": {"attitude_model": "quasi"},

@@ -626,17 +626,30 @@ def test_full_attitude_partials_match_the_rigorous_forward_model():
 
 
 def test_full_attitude_mode_is_chosen_and_reported(small_mission):
-    """An SBET carries roll, pitch and heading: the calibration uses the full attitude and
-    says so; a position-only trajectory falls back to Habib Eq. 8."""
+    """An SBET carries roll, pitch and heading: with crab or pitch above a degree ('auto') the
+    calibration uses the full attitude and says why; a position-only trajectory keeps Habib
+    Eq. 8; the crab the plan step measures is the simulated one."""
     from lidarcal.calibration.attitude import choose_model
 
     traj = small_mission.trajectory()
-    assert choose_model(traj)[0] == "full-attitude"
+    assert choose_model(traj, "full")[0] == "full-attitude"
+    kind, why = choose_model(traj, "auto", crab_deg=[0.2, -0.3], pitch_deg=[0.1, 0.4])
+    assert kind == "quasi-rigorous" and "crab up to 0.3 deg" in why
+    kind, why = choose_model(traj, "auto", crab_deg=[5.0, -5.0], pitch_deg=[0.1, 2.0])
+    assert kind == "full-attitude" and "5.0 deg of crab" in why
     bare = Trajectory(time=traj.time, xyz=traj.xyz, time_system="adjusted")
     kind, why = choose_model(bare)
     assert kind == "quasi-rigorous" and "positions only" in why
     with pytest.raises(InputError, match="roll, pitch and heading"):
         choose_model(bare, "full")
+    # the plan step measures crab (recorded heading minus track) and pitch per strip
+    from lidarcal.calibration.options import _options
+    from lidarcal.calibration.steps import plan_pairs_and_tiles
+    from lidarcal.io.las import read_strips
+
+    strips = read_strips(small_mission.strip_paths)
+    plan = plan_pairs_and_tiles(strips, traj, None, "auto", _options({}), np.random.default_rng(0))
+    assert len(plan.crab_deg) == len(strips) and max(abs(c) for c in plan.crab_deg) < 1.0
 
 
 def test_nuisance_guard_flags_a_bias_the_error_model_moved():

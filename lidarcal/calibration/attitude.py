@@ -47,8 +47,15 @@ class AttitudeGeometry(Geometry):
         return AttitudeGeometry(*(getattr(self, f)[index] for f in self._FIELDS))
 
 
-def choose_model(trajectory, option: str = "auto") -> Tuple[str, str]:
-    """``(kind, reason)``: 'full-attitude' or 'quasi-rigorous' and why."""
+def choose_model(trajectory, option: str = "auto", crab_deg=(), pitch_deg=(),
+                 threshold_deg: float = 1.0) -> Tuple[str, str]:
+    """``(kind, reason)``: 'full-attitude' or 'quasi-rigorous' and why.
+
+    'auto': the full attitude when the trajectory carries it and a strip's mean crab (heading
+    minus track) or pitch exceeds ``threshold_deg``, where Habib Eq. 8's level, no-crab
+    geometry becomes model error (z dphi sin(crab): 2 cm at 600 m for Habib's roll bias and 5
+    deg of crab); below it Eq. 8 (decision: on the simulated bcit mission, 0.3 deg of crab and
+    pitch, both models' corrections agree to 7 mm, and Eq. 8 keeps the measured results)."""
     if option not in MODELS:
         raise InputError(f"attitude_model must be one of {', '.join(MODELS)} (got {option!r})")
     has = trajectory.roll is not None and trajectory.pitch is not None and trajectory.heading is not None
@@ -57,9 +64,20 @@ def choose_model(trajectory, option: str = "auto") -> Tuple[str, str]:
     if option == "full" and not has:
         raise InputError("attitude_model='full' needs a trajectory with roll, pitch and heading (an SBET or a "
                          "CSV with attitude columns); this one has positions only: use attitude_model='auto'")
+    if has and option == "full":
+        return "full-attitude", ("attitude_model='full': bias partials with the recorded roll, pitch and "
+                                 "heading (NGA Eq. 3)")
     if has:
-        return "full-attitude", ("the trajectory carries roll, pitch and heading: bias partials with the full "
-                                 "attitude (NGA Eq. 3), so crab, pitch offset and bank are not model error")
+        worst_c = max((abs(c) for c in crab_deg), default=0.0)
+        worst_p = max((abs(p) for p in pitch_deg), default=0.0)
+        if worst_c > threshold_deg or worst_p > threshold_deg:
+            return "full-attitude", (f"the trajectory carries roll, pitch and heading and the strips fly with up to "
+                                     f"{worst_c:.1f} deg of crab and {worst_p:.1f} deg of pitch (> {threshold_deg:g} "
+                                     "deg): bias partials with the full attitude (NGA Eq. 3), so crab and pitch "
+                                     "offset are not model error")
+        return "quasi-rigorous", (f"crab up to {worst_c:.1f} deg and pitch up to {worst_p:.1f} deg (<= "
+                                  f"{threshold_deg:g} deg): Habib Eq. 8 with the heading of the local trajectory "
+                                  "line; attitude_model='full' forces the full attitude")
     return "quasi-rigorous", ("the trajectory has positions only: Habib Eq. 8 with the heading of the local "
                               "trajectory line (level platform)")
 

@@ -69,7 +69,8 @@ def calibrate(strips, trajectory, control=None, pairs="auto", params=None, progr
     # step 2: the bias model and the geometry of the points used (conventions Section 1;
     # full attitude, NGA Eq. 3, when the trajectory carries it)
     tick(progress, 0.02, "geometry")
-    model_kind, model_reason = choose_model(trajectory, opts["attitude_model"])
+    model_kind, model_reason = choose_model(trajectory, opts["attitude_model"], plan.crab_deg,
+                                            plan.pitch_deg, opts["attitude_auto_deg"])
     log.info("bias model: %s (%s)", model_kind, model_reason)
     data, near_local = strip_geometry(strips, trajectory, control, plan, names, opts, cancel,
                                       kind=model_kind)

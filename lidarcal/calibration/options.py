@@ -52,7 +52,8 @@ DEFAULTS = {
     "vertical_sigma_m": 0.03,    # without it: GNSS vertical error per strip, added to dr/dZ
     "consider_sigma": {"dZ": 0.01, "dr": 0.10},  # a-priori sigmas of parameters held fixed
     "guard_sigma": 1.0,          # warn where the nuisances move a bias > this many sigma from plain
-    "attitude_model": "auto",    # 'auto' | 'full' | 'quasi': bias partials (calibration/attitude.py)
+    "attitude_model": "auto",
+    "attitude_auto_deg": 1.0,    # 'auto': full attitude when a strip's crab or pitch exceeds this    # 'auto' | 'full' | 'quasi': bias partials (calibration/attitude.py)
 }
 
 

@@ -46,6 +46,8 @@ class Plan:
     headings: List[float]
     skipped: list
     ctrl_ok: Optional[np.ndarray] = None
+    crab_deg: List[float] = field(default_factory=list)    # per strip: heading minus track (SBET)
+    pitch_deg: List[float] = field(default_factory=list)   # per strip: mean recorded pitch
 
 
 def plan_pairs_and_tiles(strips, trajectory, control, pairs, opts, rng, cancel=None) -> Plan:
@@ -58,11 +60,16 @@ def plan_pairs_and_tiles(strips, trajectory, control, pairs, opts, rng, cancel=N
     given = parse_pairs(pairs, n)
     thin = [s.xyz[:: max(1, s.n // 200_000), :2] for s in strips]
     cand = given if given is not None else [(a, b) for a in range(n) for b in range(a + 1, n)]
-    headings = []
+    headings, crabs, pitches = [], [], []
     for s in strips:
         sub = np.arange(0, s.n, max(1, s.n // 20_000))
         g0 = point_geometry(s.xyz[sub], s.gps_time[sub], trajectory, dt=opts["dt"], check=False)
         headings.append(float(np.arctan2(np.sin(g0.k).mean(), np.cos(g0.k).mean())))
+        if trajectory.heading is not None and trajectory.pitch is not None:
+            # crab: the recorded heading (clockwise) minus the track line's (k, counter-clockwise)
+            d = -trajectory.grid_heading(s.gps_time[sub]) - g0.k
+            crabs.append(float(np.degrees(np.arctan2(np.sin(d).mean(), np.cos(d).mean()))))
+            pitches.append(float(np.degrees(np.mean(trajectory.attitude(s.gps_time[sub])[1]))))
     pair_list: List[_Pair] = []
     skipped = []
     origin = np.min([s.xyz[:, :2].min(axis=0) for s in strips], axis=0)
@@ -102,7 +109,7 @@ def plan_pairs_and_tiles(strips, trajectory, control, pairs, opts, rng, cancel=N
         raise DegenerateError("no two strips overlap (" + ", ".join(
             f"{a + 1}-{b + 1}: {100 * f:.1f}%" for a, b, f in skipped) + "); the calibration needs "
             "overlapping flight lines: check that the strips belong to the same block")
-    return Plan(pair_list, headings, skipped, ctrl_ok)
+    return Plan(pair_list, headings, skipped, ctrl_ok, crabs, pitches)
 
 
 def strip_geometry(strips, trajectory, control, plan: Plan, names, opts, cancel=None,
