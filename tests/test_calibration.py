@@ -705,3 +705,22 @@ def test_estimated_error_model_sees_the_simulated_process():
     t_long = seen["shift_X"]["implied_tau_s"] or np.inf
     t_short = estimated_error_model(short.ravel(), nodes, sig, taus)["shift_X"]["implied_tau_s"]
     assert t_short < 5.0 < t_long
+
+
+def test_switch_to_plain_where_the_error_model_does_not_fit():
+    """The acting guard's mechanism (thresholds forced to 0 here; the detection itself is
+    measured by benchmarks/robustness_calibration.py): the calibration is made again without
+    nuisances and says why; with ``switch_to_plain=False`` it keeps the nuisances."""
+    from lidarcal.calibration import calibrate
+
+    strips, traj, _, delta = block(strip_errors=False, seed=5)
+    # along-track errors of 12 cm per strip, alternating: far above the 2 cm prior
+    for i, s in enumerate(strips):
+        s.xyz[:, 1] += 0.12 * (1 if i % 2 else -1) * np.cos(s.gps_time / 0.7)
+    res = calibrate(strips, traj, iterations=4, max_tiles_per_pair=12, switch_variance_factor=0.0,
+                    switch_sigma=0.0)
+    assert "switched_from_nuisance" in res.estimability
+    assert res.options["nuisance"] is False and not res.trajectory_errors
+    assert res.warnings[0].startswith("the GNSS/INS error model does not fit this flight")
+    res2 = calibrate(strips, traj, iterations=4, max_tiles_per_pair=12, switch_to_plain=False)
+    assert "switched_from_nuisance" not in res2.estimability and res2.trajectory_errors

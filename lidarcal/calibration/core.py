@@ -167,6 +167,27 @@ def calibrate(strips, trajectory, control=None, pairs="auto", params=None, progr
             log.warning(w)
         warnings.extend(guard_warn)
 
+    # guard, acting: where the nuisances both exceed their prior and move a bias far from the
+    # plain solution, the error model does not fit this flight (short-correlated GNSS/INS
+    # errors, docs/calibration.md *Robustness matrix*): calibrate again without nuisances
+    if opts["nuisance"] and opts["switch_to_plain"] and guard:
+        moved = [k for k, v in guard["plain_solution"].items() if abs(v["shift_sigma"]) > opts["switch_sigma"]]
+        vf = max((v["variance_factor"] for v in guard["error_model"].values()), default=0.0)
+        if moved and vf > opts["switch_variance_factor"]:
+            why = (f"the GNSS/INS error model does not fit this flight: the nuisances exceed their prior "
+                   f"(variance factor {vf:.0f}) and moved {', '.join(moved)} by more than "
+                   f"{opts['switch_sigma']:g} sigma from the plain solution; calibrated again without "
+                   "nuisances (plain weighted solution, cluster-robust sigmas)")
+            log.warning(why)
+            again = dict(options)
+            again.update(nuisance=False)
+            res = calibrate(strips, trajectory, control=control, pairs=pairs, params=params,
+                            progress=progress, cancel=cancel, **again)
+            res.warnings = [why] + warnings + res.warnings
+            res.estimability["switched_from_nuisance"] = {"reason": why, **guard}
+            res.timings["calibrate_s"] = time.perf_counter() - t_start
+            return res
+
     # step 7: the result
     ne_total = sums.ne
     pairs_out = pair_summaries(pair_list, data, first_groups, ne_total, first_stats, delta)

@@ -51,7 +51,10 @@ DEFAULTS = {
     "dr_from_strips": False,     # Habib 2.2 remark 2: strips barely see dr; take it from control
     "vertical_sigma_m": 0.03,    # without it: GNSS vertical error per strip, added to dr/dZ
     "consider_sigma": {"dZ": 0.01, "dr": 0.10},  # a-priori sigmas of parameters held fixed
-    "guard_sigma": 1.0,          # warn where the nuisances move a bias > this many sigma from plain
+    "guard_sigma": 1.0,
+    "switch_to_plain": True,     # fall back to nuisance=False where the error model fails (core.py)
+    "switch_sigma": 2.0,         # ... a bias moved by more than this from the plain solution
+    "switch_variance_factor": 9.0,  # ... and the nuisances this far above their prior          # warn where the nuisances move a bias > this many sigma from plain
     "attitude_model": "auto",
     "attitude_auto_deg": 1.0,    # 'auto': full attitude when a strip's crab or pitch exceeds this    # 'auto' | 'full' | 'quasi': bias partials (calibration/attitude.py)
 }
