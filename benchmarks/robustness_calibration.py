@@ -137,8 +137,11 @@ def run_row(work: Path, row: int, variants, workers: int):
         zs = {PARAM_NAMES[j]: float(abs(err[j]) / sig[j]) for j in est if sig[j] > 0}
         rows.append({"row": row, "mission": MATRIX[row - 1][0], "regime": MATRIX[row - 1][1],
                      "variant": var, "points": int(sum(s.n for s in strips)),
-                     "after_floor_worst": float(after_r.max()), "traj_floor_worst": float(np.nanmax(adj_r)),
-                     "traj_floor_mean": float(np.nanmean(adj_r)),
+                     "after_floor_worst": float(after_r.max()),
+                     "traj_floor_worst": float(np.max(adj_r)) if adj else float("nan"),
+                     "traj_floor_mean": float(np.mean(adj_r)) if adj else float("nan"),
+                     "switched": "switched_from_nuisance" in res.estimability,
+                     "bias_model": res.estimability.get("bias_model", {}).get("kind", ""),
                      "worst_z": max(zs.values()) if zs else float("nan"),
                      "worst_z_param": max(zs, key=zs.get) if zs else "",
                      "z": zs, "err": {PARAM_NAMES[j]: float(err[j]) for j in est},
@@ -147,7 +150,8 @@ def run_row(work: Path, row: int, variants, workers: int):
         r = rows[-1]
         print(f"{row:2d} {r['mission']:<30s} {var:<8s} after/floor {r['after_floor_worst']:.2f}  "
               f"traj/floor {r['traj_floor_worst']:.2f} (mean {r['traj_floor_mean']:.2f})  worst z "
-              f"{r['worst_z']:.1f} ({r['worst_z_param']})  {r['points']} pts, cal {t_cal:.0f} s",
+              f"{r['worst_z']:.1f} ({r['worst_z_param']})  {r['points']} pts, cal {t_cal:.0f} s"
+              f"{'  [switched to plain]' if r['switched'] else ''}  {r['bias_model']}",
               flush=True)
     return rows
 

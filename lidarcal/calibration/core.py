@@ -174,19 +174,32 @@ def calibrate(strips, trajectory, control=None, pairs="auto", params=None, progr
         moved = [k for k, v in guard["plain_solution"].items() if abs(v["shift_sigma"]) > opts["switch_sigma"]]
         vf = max((v["variance_factor"] for v in guard["error_model"].values()), default=0.0)
         if moved and vf > opts["switch_variance_factor"]:
-            why = (f"the GNSS/INS error model does not fit this flight: the nuisances exceed their prior "
-                   f"(variance factor {vf:.0f}) and moved {', '.join(moved)} by more than "
-                   f"{opts['switch_sigma']:g} sigma from the plain solution; calibrated again without "
-                   "nuisances (plain weighted solution, cluster-robust sigmas)")
+            base = (f"the GNSS/INS error model does not fit this flight: the nuisances exceed their prior "
+                    f"(variance factor {vf:.0f}) and moved {', '.join(moved)} by more than "
+                    f"{opts['switch_sigma']:g} sigma from the plain solution")
+            why = base + "; calibrated again without nuisances (plain weighted solution, cluster-robust sigmas)"
             log.warning(why)
             again = dict(options)
             again.update(nuisance=False)
             res = calibrate(strips, trajectory, control=control, pairs=pairs, params=params,
                             progress=progress, cancel=cancel, **again)
-            res.warnings = [why] + warnings + res.warnings
-            res.estimability["switched_from_nuisance"] = {"reason": why, **guard}
-            res.timings["calibrate_s"] = time.perf_counter() - t_start
-            return res
+            # safety: the plain solution must fit the strip pairs (biases only) at least as well
+            # as the nuisance one; a plain solution that ran away (weak plans) is not taken
+            rms_n = _mean_pair_rms(sums.ne, pair_list, delta)
+            rms_p = float(np.nanmean([p["rms_after"] for p in res.pairs if p["rms_after"] is not None])) \
+                if res.pairs else float("nan")
+            if not (rms_p <= 1.05 * rms_n):
+                msg = (f"{base}; the plain solution fits the strip pairs worse (RMS {rms_p:.3f} m against "
+                       f"{rms_n:.3f} m) and is not taken: the nuisance solution is kept")
+                log.warning(msg)
+                warnings.append(msg)
+                guard["plain_rejected"] = {"rms_plain": rms_p, "rms_nuisance": rms_n}
+            else:
+                res.warnings = [why] + warnings + res.warnings
+                res.estimability["switched_from_nuisance"] = {"reason": why, "rms_plain": rms_p,
+                                                              "rms_nuisance": rms_n, **guard}
+                res.timings["calibrate_s"] = time.perf_counter() - t_start
+                return res
 
     # step 7: the result
     ne_total = sums.ne
@@ -196,6 +209,13 @@ def calibrate(strips, trajectory, control=None, pairs="auto", params=None, progr
                         strip_nodes, n_node, pairs_out, control_out, warnings, it, converged, history,
                         {"kind": model_kind, "reason": model_reason}, guard, {"calibrate_s": time.perf_counter() - t_start, "pairs_and_tiles_s": t_pairs,
                          "geometry_s": t_geom, "iterations_s": t_iter})
+
+
+def _mean_pair_rms(ne, pair_list, delta) -> float:
+    """Mean over the strip pairs of the RMS normal distance with the biases ``delta`` applied."""
+    vals = [ne.groups[p.name].rms(delta) for p in pair_list if p.name in ne.groups]
+    vals = [v for v in vals if np.isfinite(v)]
+    return float(np.mean(vals)) if vals else float("nan")
 
 
 def build_result(delta, sol, est, solved, forced, opts, pairs, names, strips, data, control,
