@@ -173,7 +173,17 @@ def calibrate(strips, trajectory, control=None, pairs="auto", params=None, progr
     if opts["nuisance"] and opts["switch_to_plain"] and guard:
         moved = [k for k, v in guard["plain_solution"].items() if abs(v["shift_sigma"]) > opts["switch_sigma"]]
         vf = max((v["variance_factor"] for v in guard["error_model"].values()), default=0.0)
-        if moved and vf > opts["switch_variance_factor"]:
+        far = max((abs(v["shift_sigma"]) for v in guard["plain_solution"].values()), default=0.0)
+        # decision: a plain solution more than switch_max_sigma (5) from the nuisance one lies
+        # in a direction the strips do not determine without the error model (weak plans:
+        # laterally offset opposite pairs gave 165x the floor): the nuisance solution is kept
+        if moved and vf > opts["switch_variance_factor"] and far > opts["switch_max_sigma"]:
+            msg = (f"the nuisances exceed their prior (variance factor {vf:.0f}) but the plain solution lies "
+                   f"{far:.1f} sigma away (> {opts['switch_max_sigma']:g}): the plan does not determine the "
+                   "biases without the error model; the nuisance solution is kept")
+            log.warning(msg)
+            warnings.append(msg)
+        elif moved and vf > opts["switch_variance_factor"]:
             base = (f"the GNSS/INS error model does not fit this flight: the nuisances exceed their prior "
                     f"(variance factor {vf:.0f}) and moved {', '.join(moved)} by more than "
                     f"{opts['switch_sigma']:g} sigma from the plain solution")

@@ -54,7 +54,8 @@ DEFAULTS = {
     "guard_sigma": 1.0,
     "switch_to_plain": True,     # fall back to nuisance=False where the error model fails (core.py)
     "switch_sigma": 2.0,         # ... a bias moved by more than this from the plain solution
-    "switch_variance_factor": 9.0,  # ... and the nuisances this far above their prior          # warn where the nuisances move a bias > this many sigma from plain
+    "switch_variance_factor": 9.0,  # ... and the nuisances this far above their prior
+    "switch_max_sigma": 5.0,     # ... but not when the plain solution is farther than this          # warn where the nuisances move a bias > this many sigma from plain
     "attitude_model": "auto",
     "attitude_auto_deg": 1.0,    # 'auto': full attitude when a strip's crab or pitch exceeds this    # 'auto' | 'full' | 'quasi': bias partials (calibration/attitude.py)
 }
