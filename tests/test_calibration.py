@@ -523,3 +523,209 @@ def test_trajectory_error_at_interpolates_the_nuisance_nodes():
     # the JSON round trip keeps them
     back = CalibrationResult.from_dict(res.to_dict())
     assert back.trajectory_errors[0]["values"] == vals.tolist()
+
+
+def test_two_identical_calibrations_give_identical_bytes():
+    """Issue 13 item 4: the tiles' partial sums are added in a fixed order (task index), not
+    in the thread pool's completion order, so calibration.json does not depend on timing."""
+    from lidarcal.calibration import calibrate
+
+    strips, traj, _, _ = block(strip_errors=True, seed=2)
+    texts = []
+    for workers in (4, 3):
+        res = calibrate(strips, traj, workers=workers, iterations=3, max_tiles_per_pair=12)
+        d = res.to_dict()
+        d.pop("created")
+        d.pop("timings")
+        d["options"].pop("workers")
+        texts.append(json.dumps(d, sort_keys=True))
+    assert texts[0] == texts[1]
+
+
+def test_calibration_package_steps_are_public():
+    """The calibration is a package of named steps; the old module's names still import."""
+    import lidarcal.calibration as cal
+    from lidarcal.calibration import steps
+
+    for name in ("calibrate", "CalibrationResult", "apply_calibration", "trajectory_error_at",
+                 "fast_geometry", "error_model_options", "gauss_markov_precision", "DEFAULTS",
+                 "NUISANCE_NAMES", "_pair_tile_task", "_TileCache", "_options"):
+        assert hasattr(cal, name), name
+    for name in ("plan_pairs_and_tiles", "strip_geometry", "structural_rules", "choose_parameters",
+                 "iteration_sums", "final_covariance"):
+        assert callable(getattr(steps, name)), name
+
+
+def test_simulator_span_plans_and_crab():
+    """Issue 11 simulator span: the plans give the strip relations they are named after, and a
+    crab angle turns the aircraft's heading (the scanner) away from its track."""
+    import math
+
+    from lidarcal.pairs import relation
+    from lidarcal.simulate.flight import make_line
+    from lidarcal.simulate.plans import PLANS, span_settings
+    from lidarcal.simulate.run import resolve_settings
+
+    rels = {}
+    for plan in PLANS:
+        s = resolve_settings("small", span_settings(plan=plan, crab_deg=5.0, pitch_offset_deg=2.0,
+                                                    gnss_tau_s=2.0, height=1000, length=800))
+        hd = [math.radians(sp["heading_deg"]) for sp in s["strips"]]
+        rels[plan] = {relation(a, b) for i, a in enumerate(hd) for b in hd[i + 1:]}
+        assert s["gnss_tau_s"] == 2.0 and s["pitch_offset_deg"] == 2.0
+        assert {sp["height"] for sp in s["strips"]} == ({1000.0} if plan == "one_height" else {1000.0, 500.0})
+    assert rels["opposite"] == {"opposite", "same"} and "crossing" not in rels["habib"]
+    assert rels["crossing"] == {"crossing", "opposite"} or rels["crossing"] == {"crossing"}
+    s = resolve_settings("small", span_settings(plan="habib", crab_deg=6.0))
+    line = make_line(s["strips"][0], s, 45.0, 0.0, np.random.default_rng(0))
+    t = np.linspace(0.0, 5.0, 50)
+    _, _, _, yaw = line.exact_state(t)
+    track = math.atan2(line.direction[0], line.direction[1])
+    assert abs(np.degrees(np.mean(yaw) - track) - 6.0) < 0.5      # crab (wander averages out)
+    # the presets are unchanged: no crab by default
+    s0 = resolve_settings("small")
+    assert s0["crab_deg"] == 0.0 and all("crab_deg" not in sp for sp in s0["strips"])
+
+
+def test_full_attitude_partials_match_the_rigorous_forward_model():
+    """Full-attitude mode: the bias partials with the recorded roll, pitch and heading (NGA
+    Eq. 3 linearised) reproduce the simulator's forward model (true vs nominal sensor) to
+    second order at 3 deg bank/pitch and any heading, where Habib Eq. 8 (level platform,
+    heading from the track) is off by centimetres; ``correction`` agrees with the blocks."""
+    from lidarcal.biasmodel import body_to_map, correction, design_matrix, design_matrix_full
+    from lidarcal.calibration.attitude import AttitudeGeometry
+    from lidarcal.simulate.forward import forward_points
+    from lidarcal.simulate.run import habib_to_platform
+
+    rng = np.random.default_rng(1)
+    n = 3000
+    roll, pitch = np.radians(rng.uniform(-3, 3, (2, n)))
+    head = np.radians(rng.uniform(-180, 180, n))
+    enc = np.radians(rng.uniform(-25, 25, n))
+    rng_m = rng.uniform(300, 2500, n)
+    pos = rng.uniform(-100, 100, (n, 3))
+    lever = np.array([0.0, 0.25, -0.40])
+    delta = np.array([0.03, -0.02, 0.01, -29 * ARCSEC, -91 * ARCSEC, 40 * ARCSEC, 0.118, 1.04e-4])
+    dX, dY, dZ, dw, dphi, dk, dr, dS = delta
+    true = forward_points(rng_m, enc / (1 + dS), roll, pitch, head, pos, (-dphi, -dw, dk),
+                          habib_to_platform(lever - delta[:3]))
+    used = forward_points(rng_m + dr, enc, roll, pitch, head, pos, (0, 0, 0), habib_to_platform(lever))
+    R = body_to_map(roll, pitch, head)
+    p = np.einsum("nji,nj->ni", R, used - pos)
+    beta = np.arctan(p[:, 0] / p[:, 2])
+    A = design_matrix_full(p[:, 0], p[:, 1], p[:, 2], beta, roll, pitch, head)
+    shift = used - true
+    assert np.abs(shift).max() > 0.5
+    assert np.abs(shift - A @ delta).max() < 1e-3                    # second-order terms only
+    quasi = design_matrix(p[:, 0], p[:, 2], -head, beta) @ delta
+    assert np.abs(shift - quasi).max() > 0.03                          # level model: cm off
+    g = AttitudeGeometry(x=p[:, 0], z=p[:, 2], k=-head, beta=beta, range=rng_m, firing=pos, y=p[:, 1],
+                         roll=roll, pitch=pitch, heading=head)
+    np.testing.assert_allclose(correction(g, delta), A @ delta, atol=1e-12)
+    np.testing.assert_allclose(np.einsum("nij,nj->ni", R, p), used - pos, atol=1e-9)  # R orthonormal
+
+
+def test_full_attitude_mode_is_chosen_and_reported(small_mission):
+    """An SBET carries roll, pitch and heading: with crab or pitch above a degree ('auto') the
+    calibration uses the full attitude and says why; a position-only trajectory keeps Habib
+    Eq. 8; the crab the plan step measures is the simulated one."""
+    from lidarcal.calibration.attitude import choose_model
+
+    traj = small_mission.trajectory()
+    assert choose_model(traj, "full")[0] == "full-attitude"
+    kind, why = choose_model(traj, "auto", crab_deg=[0.2, -0.3], pitch_deg=[0.1, 0.4])
+    assert kind == "quasi-rigorous" and "crab up to 0.3 deg" in why
+    kind, why = choose_model(traj, "auto", crab_deg=[5.0, -5.0], pitch_deg=[0.1, 2.0])
+    assert kind == "full-attitude" and "5.0 deg of crab" in why
+    bare = Trajectory(time=traj.time, xyz=traj.xyz, time_system="adjusted")
+    kind, why = choose_model(bare)
+    assert kind == "quasi-rigorous" and "positions only" in why
+    with pytest.raises(InputError, match="roll, pitch and heading"):
+        choose_model(bare, "full")
+    # the plan step measures crab (recorded heading minus track) and pitch per strip
+    from lidarcal.calibration.options import _options
+    from lidarcal.calibration.steps import plan_pairs_and_tiles
+    from lidarcal.io.las import read_strips
+
+    strips = read_strips(small_mission.strip_paths)
+    plan = plan_pairs_and_tiles(strips, traj, None, "auto", _options({}), np.random.default_rng(0))
+    assert len(plan.crab_deg) == len(strips) and max(abs(c) for c in plan.crab_deg) < 1.0
+
+
+def test_nuisance_guard_flags_a_bias_the_error_model_moved():
+    """Guard (issue 11): a bias the nuisance model moved by more than one reported sigma from
+    the plain weighted solution of the same normal equations is warned about (closed form)."""
+    from lidarcal.adjustment import NormalEquations
+    from lidarcal.calibration.steps import nuisance_guard
+
+    P = 8 + 6
+    N = np.eye(P) * 4.0
+    b = np.arange(P, dtype=float)                 # plain solution: b / 4
+    ne = NormalEquations(N=N, b=b, q=1000)
+    solved = np.ones(8, bool)
+    solved[2] = False
+    plain = b[:8] / 4.0
+    cov = np.eye(8) * 0.01                        # sigma 0.1
+    delta = plain.copy()
+    delta[2] = 0.0
+    delta[5] += 0.25                              # 2.5 sigma from plain
+    delta[0] -= 0.05                              # 0.5 sigma: fine
+    info, warns = nuisance_guard(ne, solved, delta, cov, {"guard_sigma": 1.0})
+    assert abs(info["dk"]["shift_sigma"] - 2.5) < 1e-9 and abs(info["dX"]["plain"] - plain[0]) < 1e-12
+    assert len(warns) == 1 and warns[0].startswith("dk:") and "+2.5 sigma" in warns[0]
+    assert "dZ" not in info
+
+
+def test_estimated_error_model_sees_the_simulated_process():
+    """The error model read from nuisance series: a Gauss-Markov series drawn with the prior's
+    own sigma and tau gives variance factor ~1 and its correlation time back; a series 4x too
+    large gives ~16 (closed form, many strips)."""
+    from lidarcal.calibration.nuisance import estimated_error_model
+    from lidarcal.simulate.flight import gauss_markov
+
+    rng = np.random.default_rng(4)
+    k, step, n_strips = 12, 3.0, 200
+    sig = np.array([0.02, 0.02, 0.03, 1e-5, 1e-5, 2e-5])
+    taus = [30.0] * 3 + [60.0] * 3
+    x = np.zeros((k * n_strips, 6))
+    for i in range(n_strips):
+        for c in range(6):
+            x[i * k:(i + 1) * k, c] = gauss_markov(rng, k, step, sig[c], taus[c])
+    nodes = [(i * k, k, step) for i in range(n_strips)]
+    seen = estimated_error_model(x.ravel(), nodes, sig, taus)
+    assert abs(seen["shift_X"]["variance_factor"] - 1.0) < 0.15
+    assert abs(seen["heading"]["rms"] - 2e-5 / ARCSEC) / (2e-5 / ARCSEC) < 0.15
+    seen4 = estimated_error_model(4.0 * x.ravel(), nodes, sig, taus)
+    assert 12.0 < seen4["shift_Y"]["variance_factor"] < 20.0
+    # correlation time: lag-one correlation of mean-removed short series is biased low; it
+    # still tells 30 s from 3 s
+    short = np.zeros_like(x)
+    for i in range(n_strips):
+        short[i * k:(i + 1) * k, 0] = gauss_markov(rng, k, step, sig[0], 3.0)
+    t_long = seen["shift_X"]["implied_tau_s"] or np.inf
+    t_short = estimated_error_model(short.ravel(), nodes, sig, taus)["shift_X"]["implied_tau_s"]
+    assert t_short < 5.0 < t_long
+
+
+def test_switch_to_plain_where_the_error_model_does_not_fit():
+    """The acting guard's mechanism (thresholds forced to 0 here; the detection itself is
+    measured by benchmarks/robustness_calibration.py): the calibration is made again without
+    nuisances and says why; with ``switch_to_plain=False`` it keeps the nuisances."""
+    from lidarcal.calibration import calibrate
+
+    strips, traj, _, delta = block(strip_errors=False, seed=5)
+    # along-track errors of 12 cm per strip, alternating: far above the 2 cm prior
+    for i, s in enumerate(strips):
+        s.xyz[:, 1] += 0.12 * (1 if i % 2 else -1) * np.cos(s.gps_time / 0.7)
+    res = calibrate(strips, traj, iterations=4, max_tiles_per_pair=12, switch_variance_factor=0.0,
+                    switch_sigma=0.0, switch_max_sigma=1e9)
+    assert "switched_from_nuisance" in res.estimability
+    assert res.options["nuisance"] is False and not res.trajectory_errors
+    assert res.warnings[0].startswith("the GNSS/INS error model does not fit this flight")
+    res2 = calibrate(strips, traj, iterations=4, max_tiles_per_pair=12, switch_to_plain=False)
+    assert "switched_from_nuisance" not in res2.estimability and res2.trajectory_errors
+    far = max(abs(v["shift_sigma"]) for v in res2.estimability["plain_solution"].values())
+    res3 = calibrate(strips, traj, iterations=4, max_tiles_per_pair=12, switch_variance_factor=0.0,
+                     switch_sigma=0.0, switch_max_sigma=0.5 * far)    # plain too far: kept
+    assert "switched_from_nuisance" not in res3.estimability and res3.trajectory_errors
+    assert any("the nuisance solution is kept" in w for w in res3.warnings)
