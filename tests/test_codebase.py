@@ -16,16 +16,9 @@ MAX_MODULE_LINES = 800
 MAX_FUNCTION_LINES = 150          # body lines, the docstring not counted
 
 #: modules allowed to be longer, and why
-MODULE_EXCEPTIONS = {
-    # the calibration iteration; its split (options, geometry, solution, result) belongs to the
-    # calibration work in progress on lidarcal/calibration.py
-    "lidarcal/calibration.py": 1100,
-}
+MODULE_EXCEPTIONS: dict = {}
 #: functions allowed to be longer, and why
-FUNCTION_EXCEPTIONS = {
-    # Habib steps 1-7 in one loop (same owner as above)
-    ("lidarcal/calibration.py", "calibrate"): 400,
-}
+FUNCTION_EXCEPTIONS: dict = {}
 
 
 def _modules():

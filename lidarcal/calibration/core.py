@@ -150,66 +150,13 @@ def calibrate(strips, trajectory, control=None, pairs="auto", params=None, progr
     warnings.extend(correlation_warnings(sol.covariance, solved, opts["corr_warn"]))
     guard = {}
     if opts["nuisance"]:
-        # the error model the nuisances show, next to their prior (diagnostic, reported)
-        seen = estimated_error_model(sol.nuisance, strip_nodes, nui_sig, nui_tau)
-        guard["error_model"] = seen
-        loose = [f"{k} ({v['variance_factor']:.0f}x)" for k, v in seen.items() if v["variance_factor"] > 9.0]
-        if loose:
-            msg = ("the estimated GNSS/INS errors exceed their prior (variance factor above 9: "
-                   + ", ".join(loose) + "): the nuisances take up a signal the error model does not expect "
-                   "(a bias they cannot be told from, or a wrong --gnss-*/--ins-* model)")
-            log.warning(msg)
-            warnings.append(msg)
-        # guard: where the nuisance model moves a bias by more than a sigma from the plain solution
-        plain, guard_warn = nuisance_guard(sums.ne, solved, delta, sol.covariance, opts)
-        guard["plain_solution"] = plain
-        for w in guard_warn:
-            log.warning(w)
-        warnings.extend(guard_warn)
-
-    # guard, acting: where the nuisances both exceed their prior and move a bias far from the
-    # plain solution, the error model does not fit this flight (short-correlated GNSS/INS
-    # errors, docs/calibration.md *Robustness matrix*): calibrate again without nuisances
-    if opts["nuisance"] and opts["switch_to_plain"] and guard:
-        moved = [k for k, v in guard["plain_solution"].items() if abs(v["shift_sigma"]) > opts["switch_sigma"]]
-        vf = max((v["variance_factor"] for v in guard["error_model"].values()), default=0.0)
-        far = max((abs(v["shift_sigma"]) for v in guard["plain_solution"].values()), default=0.0)
-        # decision: a plain solution more than switch_max_sigma (5) from the nuisance one lies
-        # in a direction the strips do not determine without the error model (weak plans:
-        # laterally offset opposite pairs gave 165x the floor): the nuisance solution is kept
-        if moved and vf > opts["switch_variance_factor"] and far > opts["switch_max_sigma"]:
-            msg = (f"the nuisances exceed their prior (variance factor {vf:.0f}) but the plain solution lies "
-                   f"{far:.1f} sigma away (> {opts['switch_max_sigma']:g}): the plan does not determine the "
-                   "biases without the error model; the nuisance solution is kept")
-            log.warning(msg)
-            warnings.append(msg)
-        elif moved and vf > opts["switch_variance_factor"]:
-            base = (f"the GNSS/INS error model does not fit this flight: the nuisances exceed their prior "
-                    f"(variance factor {vf:.0f}) and moved {', '.join(moved)} by more than "
-                    f"{opts['switch_sigma']:g} sigma from the plain solution")
-            why = base + "; calibrated again without nuisances (plain weighted solution, cluster-robust sigmas)"
-            log.warning(why)
-            again = dict(options)
-            again.update(nuisance=False)
-            res = calibrate(strips, trajectory, control=control, pairs=pairs, params=params,
-                            progress=progress, cancel=cancel, **again)
-            # safety: the plain solution must fit the strip pairs (biases only) at least as well
-            # as the nuisance one; a plain solution that ran away (weak plans) is not taken
-            rms_n = _mean_pair_rms(sums.ne, pair_list, delta)
-            rms_p = float(np.nanmean([p["rms_after"] for p in res.pairs if p["rms_after"] is not None])) \
-                if res.pairs else float("nan")
-            if not (rms_p <= 1.05 * rms_n):
-                msg = (f"{base}; the plain solution fits the strip pairs worse (RMS {rms_p:.3f} m against "
-                       f"{rms_n:.3f} m) and is not taken: the nuisance solution is kept")
-                log.warning(msg)
-                warnings.append(msg)
-                guard["plain_rejected"] = {"rms_plain": rms_p, "rms_nuisance": rms_n}
-            else:
-                res.warnings = [why] + warnings + res.warnings
-                res.estimability["switched_from_nuisance"] = {"reason": why, "rms_plain": rms_p,
-                                                              "rms_nuisance": rms_n, **guard}
-                res.timings["calibrate_s"] = time.perf_counter() - t_start
-                return res
+        guard = _nuisance_diagnostics(sol, strip_nodes, nui_sig, nui_tau, sums.ne, solved, delta, opts, warnings)
+        if opts["switch_to_plain"]:
+            switched = _switch_to_plain(guard, opts, options, sums.ne, pair_list, delta, warnings, t_start,
+                                        (strips, trajectory), dict(control=control, pairs=pairs, params=params,
+                                                                   progress=progress, cancel=cancel))
+            if switched is not None:
+                return switched
 
     # step 7: the result
     ne_total = sums.ne
@@ -217,8 +164,78 @@ def calibrate(strips, trajectory, control=None, pairs="auto", params=None, progr
     control_out = control_summary(sums.ctrl_info, first_groups, ne_total, delta) if has_vctrl else None
     return build_result(delta, sol, est, solved, forced, opts, pairs, names, strips, data, control,
                         strip_nodes, n_node, pairs_out, control_out, warnings, it, converged, history,
-                        {"kind": model_kind, "reason": model_reason}, guard, {"calibrate_s": time.perf_counter() - t_start, "pairs_and_tiles_s": t_pairs,
+                        {"kind": model_kind, "reason": model_reason}, guard,
+                        {"calibrate_s": time.perf_counter() - t_start, "pairs_and_tiles_s": t_pairs,
                          "geometry_s": t_geom, "iterations_s": t_iter})
+
+
+def _nuisance_diagnostics(sol, strip_nodes, nui_sig, nui_tau, ne, solved, delta, opts, warnings) -> dict:
+    """The GNSS/INS error model the nuisances show next to their prior, and the plain weighted
+    solution of the same pairs (the guard, docs/calibration.md); warnings appended in place."""
+    guard = {}
+    seen = estimated_error_model(sol.nuisance, strip_nodes, nui_sig, nui_tau)
+    guard["error_model"] = seen
+    loose = [f"{k} ({v['variance_factor']:.0f}x)" for k, v in seen.items() if v["variance_factor"] > 9.0]
+    if loose:
+        msg = ("the estimated GNSS/INS errors exceed their prior (variance factor above 9: "
+               + ", ".join(loose) + "): the nuisances take up a signal the error model does not expect "
+               "(a bias they cannot be told from, or a wrong --gnss-*/--ins-* model)")
+        log.warning(msg)
+        warnings.append(msg)
+    # guard: where the nuisance model moves a bias by more than a sigma from the plain solution
+    plain, guard_warn = nuisance_guard(ne, solved, delta, sol.covariance, opts)
+    guard["plain_solution"] = plain
+    for w in guard_warn:
+        log.warning(w)
+    warnings.extend(guard_warn)
+    return guard
+
+
+def _switch_to_plain(guard, opts, options, ne, pair_list, delta, warnings, t_start, data_args, call_kw):
+    """The guard, acting: where the nuisances both exceed their prior and move a bias far from
+    the plain solution, the error model does not fit this flight (short-correlated GNSS/INS
+    errors, docs/calibration.md *Robustness matrix*): calibrate again without nuisances and
+    return that result, or None to keep the nuisance solution."""
+    moved = [k for k, v in guard["plain_solution"].items() if abs(v["shift_sigma"]) > opts["switch_sigma"]]
+    vf = max((v["variance_factor"] for v in guard["error_model"].values()), default=0.0)
+    far = max((abs(v["shift_sigma"]) for v in guard["plain_solution"].values()), default=0.0)
+    if not (moved and vf > opts["switch_variance_factor"]):
+        return None
+    # decision: a plain solution more than switch_max_sigma (5) from the nuisance one lies
+    # in a direction the strips do not determine without the error model (weak plans:
+    # laterally offset opposite pairs gave 165x the floor): the nuisance solution is kept
+    if far > opts["switch_max_sigma"]:
+        msg = (f"the nuisances exceed their prior (variance factor {vf:.0f}) but the plain solution lies "
+               f"{far:.1f} sigma away (> {opts['switch_max_sigma']:g}): the plan does not determine the "
+               "biases without the error model; the nuisance solution is kept")
+        log.warning(msg)
+        warnings.append(msg)
+        return None
+    base = (f"the GNSS/INS error model does not fit this flight: the nuisances exceed their prior "
+            f"(variance factor {vf:.0f}) and moved {', '.join(moved)} by more than "
+            f"{opts['switch_sigma']:g} sigma from the plain solution")
+    why = base + "; calibrated again without nuisances (plain weighted solution, cluster-robust sigmas)"
+    log.warning(why)
+    again = dict(options)
+    again.update(nuisance=False)
+    res = calibrate(*data_args, **call_kw, **again)
+    # safety: the plain solution must fit the strip pairs (biases only) at least as well
+    # as the nuisance one; a plain solution that ran away (weak plans) is not taken
+    rms_n = _mean_pair_rms(ne, pair_list, delta)
+    rms_p = float(np.nanmean([p["rms_after"] for p in res.pairs if p["rms_after"] is not None])) \
+        if res.pairs else float("nan")
+    if not (rms_p <= 1.05 * rms_n):
+        msg = (f"{base}; the plain solution fits the strip pairs worse (RMS {rms_p:.3f} m against "
+               f"{rms_n:.3f} m) and is not taken: the nuisance solution is kept")
+        log.warning(msg)
+        warnings.append(msg)
+        guard["plain_rejected"] = {"rms_plain": rms_p, "rms_nuisance": rms_n}
+        return None
+    res.warnings = [why] + warnings + res.warnings
+    res.estimability["switched_from_nuisance"] = {"reason": why, "rms_plain": rms_p,
+                                                  "rms_nuisance": rms_n, **guard}
+    res.timings["calibrate_s"] = time.perf_counter() - t_start
+    return res
 
 
 def _mean_pair_rms(ne, pair_list, delta) -> float:
