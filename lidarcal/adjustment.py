@@ -493,20 +493,3 @@ def analyse(ne: NormalEquations, candidates: Sequence[bool], *, min_visibility: 
                                        f"(condition {cond:.2g} of the scaled normal matrix)")
     rank = int(np.linalg.matrix_rank(Nm[np.ix_(idx, idx)] / np.outer(np.sqrt(np.diag(Nm)[idx]), np.sqrt(np.diag(Nm)[idx])))) if idx.size else 0
     return Estimability(cand, reasons, rank, cond, vis, warnings)
-
-
-def tukey_weights(residual: np.ndarray, scale: float, c: float = 4.685) -> np.ndarray:
-    """Tukey biweight ``(1 - (r / (c s))^2)^2`` (0 beyond c s): robust down-weighting of pairs
-    on vegetation or changed ground, whose normal distances do not follow the bias model."""
-    if not np.isfinite(scale) or scale <= 0:
-        return np.ones_like(residual)
-    u = residual / (c * scale)
-    return np.where(np.abs(u) < 1, (1 - u * u) ** 2, 0.0)
-
-
-def robust_scale(residual: np.ndarray) -> float:
-    """1.4826 * median absolute deviation from the median (NaN for no data)."""
-    r = np.asarray(residual, float)
-    if r.size == 0:
-        return float("nan")
-    return float(1.4826 * np.median(np.abs(r - np.median(r))))

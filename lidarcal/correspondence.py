@@ -112,7 +112,6 @@ class TileSurface:
     """
 
     def __init__(self, surf=None, tin_idx=None):
-        self.surface = None
         self.tin = None
         self.tree = None
         self.tin_idx = None
@@ -123,7 +122,6 @@ class TileSurface:
     def build(self, surf, tin_idx=None) -> bool:
         """Build once; True when the tile has a usable TIN."""
         if self.tin is None:
-            self.surface = surf
             self.tin_idx = np.arange(surf.shape[0]) if tin_idx is None else tin_idx
             try:
                 self.tin = triangulate(surf[self.tin_idx, :2])
@@ -131,6 +129,11 @@ class TileSurface:
                 self.tin = False
             self.tree = cKDTree(surf)
         return self.tin is not False
+
+    @property
+    def surface(self):
+        """The tile's points (the kd-tree's own array: no second copy is kept)."""
+        return None if self.tree is None else self.tree.data
 
     @property
     def ok(self) -> bool:

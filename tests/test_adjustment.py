@@ -3,7 +3,8 @@ import numpy as np
 import pytest
 
 from lidarcal.adjustment import (GroupStats, NormalEquations, analyse, correlation, rank1_weight,
-                                 reduce_pairs, robust_scale, solve, tukey_weights)
+                                 reduce_pairs, solve)
+from lidarcal.robust import robust_scale, tukey_weights
 from lidarcal.errors import DegenerateError
 
 

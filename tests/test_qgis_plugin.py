@@ -854,10 +854,8 @@ def test_workflow_apply_and_quality(workflow):
     assert q["CONTROL_RMSE_AFTER"] < q["CONTROL_RMSE_BEFORE"]
     assert workflow["dialog"].quality_table.rowCount() == 2
     html = Path(q["OUTPUT"]).read_text()
-    if q["METHOD"] == "icpatch":  # lidarcal.quality.assess_quality: Habib Tables 3-4 and Figure 4
-        assert "Table 3" in html and "Table 4" in html and "data:image/png" in html
-    else:  # the plugin's simple overlap statistics while the engine module is missing
-        assert q["METHOD"] == "overlap" and html.count("<tr>") >= 2 * q["N_PAIRS"]
+    assert q["METHOD"] == "icpatch"  # lidarcal.quality.assess_quality: Habib Tables 3-4 and Figure 4
+    assert "Table 3" in html and "Table 4" in html and "data:image/png" in html
 
 
 def test_workflow_intensity_correction_tracks_reflectance_better(workflow):

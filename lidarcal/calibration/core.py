@@ -8,7 +8,8 @@ from typing import List
 
 import numpy as np
 
-from ..adjustment import robust_scale, solve
+from ..adjustment import solve
+from ..robust import robust_scale
 from ..biasmodel import PARAM_NAMES
 from ..errors import DegenerateError, InputError
 from ..progress import check, tick

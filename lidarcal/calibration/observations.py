@@ -12,9 +12,10 @@ from typing import Optional
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ..adjustment import NormalEquations, tukey_weights
+from ..adjustment import NormalEquations
+from ..robust import tukey_weights
 from ..biasmodel import PARAM_NAMES, design_blocks
-from ..correspondence import point_to_patch, triangulate
+from ..correspondence import TileSurface, point_to_patch
 
 from .nuisance import NUISANCE_NAMES  # noqa: F401  (order of the nuisance columns)
 
@@ -49,34 +50,12 @@ class _Pair:
     tiles: list
 
 
-class _TileCache:
-    """TIN and kd-tree of one tile's S2 points, built once and reused by every iteration.
-
-    The TIN is built on S2's *biased* coordinates; each iteration S1's points are carried into
-    that frame (``X_A - A_A delta + c_B``, with ``c_B`` the S2 correction ``A_B delta`` fitted
-    as a linear function of X, Y, Z over the tile, exact to about a millimetre because the
-    correction field is smooth), so triangulation and plane fits need not be redone.
-    """
-
-    def __init__(self):
-        self.tin = None
-        self.tree = None
-        self.tin_idx = None
-        self.tree2 = None   # 2D kd-tree (control: carrying the control into the strip's frame)
-
-    def build(self, surf, tin_idx=None) -> bool:
-        """Build (once) the TIN of ``surf[tin_idx]`` and the kd-tree of ``surf``; False when
-        the points cannot be triangulated (collinear or too few)."""
-        if self.tin is None:
-            from scipy.spatial import QhullError
-
-            self.tin_idx = np.arange(surf.shape[0]) if tin_idx is None else tin_idx
-            try:
-                self.tin = triangulate(surf[self.tin_idx, :2])
-            except (QhullError, ValueError):
-                self.tin = False
-            self.tree = cKDTree(surf)
-        return self.tin is not False
+#: TIN and kd-tree of one tile's S2 points, built once and reused by every iteration. The TIN is
+#: built on S2's *biased* coordinates; each iteration S1's points are carried into that frame
+#: (``X_A - A_A delta + c_B``, with ``c_B`` the S2 correction ``A_B delta`` fitted as a linear
+#: function of X, Y, Z over the tile, exact to about a millimetre because the correction field is
+#: smooth), so triangulation and plane fits need not be redone.
+_TileCache = TileSurface
 
 
 

@@ -22,7 +22,8 @@ from typing import Dict, List, Optional, Tuple
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ..adjustment import NormalEquations, analyse, correlation, robust_scale, tukey_weights
+from ..adjustment import NormalEquations, analyse, correlation
+from ..robust import robust_scale, tukey_weights
 from ..biasmodel import PARAM_NAMES, correction
 from ..correspondence import make_tiles, overlap_fraction, tile_groups
 from ..errors import DegenerateError, InputError

@@ -98,7 +98,37 @@ def calibration_report(res, report=None):
         rows.append(["control", "", c.get("n_before"), f"{c['rms_before'] or float('nan'):.4f}",
                      c.get("n_after"), f"{c['rms_after'] or float('nan'):.4f}"])
     rep.table(rows, ["pair", "relation", "pairs before", "RMS normal distance before (m)", "pairs after",
-                     "RMS after (m)"])
+                     "RMS after (m)"], caption="Strip pairs (Habib Eq. 11) and control (Eq. 12)")
+    _model_sections(rep, est)
     for w in res.warnings:
         rep.warning(w, concerns="calibration")
     return rep
+
+
+def _model_sections(rep, est: dict) -> None:
+    """The bias model used and why, the GNSS/INS error model the nuisances show next to its
+    prior, and the plain solution of the guard (docs/calibration.md)."""
+    bm = est.get("bias_model") or {}
+    if bm:
+        rep.paragraph(f"Bias model: {bm.get('kind', '?')} ({bm.get('reason', '')}).")
+    switched = est.get("switched_from_nuisance")
+    if switched:
+        rep.paragraph(f"Calibrated without GNSS/INS nuisances: {switched.get('reason', '')}.")
+    seen = est.get("error_model") or (switched or {}).get("error_model") or {}
+    if seen:
+        g = _fmt
+        rep.table([[k, v.get("unit", ""), g(v.get("prior_sigma"), ".3g"), g(v.get("prior_tau_s"), ".3g"),
+                    g(v.get("rms"), ".3g"), g(v.get("variance_factor"), ".2f"), g(v.get("implied_tau_s"), ".3g")]
+                   for k, v in seen.items()],
+                  ["component", "unit", "prior sigma", "prior tau (s)", "RMS estimated", "variance factor",
+                   "implied tau (s)"],
+                  caption="GNSS/INS error model: prior and as seen in the estimated nuisances")
+    plain = est.get("plain_solution") or (switched or {}).get("plain_solution") or {}
+    rows = [[k, _fmt(v.get("shift_sigma"), "+.2f")] for k, v in plain.items()] if plain else []
+    if rows:
+        rep.table(rows, ["parameter", "plain minus nuisance solution (sigma)"],
+                  caption="Guard: the plain weighted solution of the same pairs")
+
+
+def _fmt(v, spec: str) -> str:
+    return "-" if v is None else format(v, spec)

@@ -50,28 +50,12 @@ def read_inputs(alg, parameters, context, with_control=True, split=True):
 
 
 def calibration_report(data, png_path=None):
-    """HTML report of a calibration (values with sigmas in arc-seconds, pairs, plots, warnings)."""
-    rep = bridge.engine("report").Report("LiDAR system calibration")
-    rep.paragraph("%s; %d iterations (%s), sigma0 = %.4f m, q = %s point-patch pairs, m = %s unknowns." % (
-        data.get("model", "Habib et al. 2011"), data.get("iterations", 0),
-        "converged" if data.get("converged") else "not converged", float(data.get("sigma0") or float("nan")),
-        data.get("q"), data.get("m")))
-    rows = [[name, label, calibration_view.fmt(v, unit), calibration_view.fmt(s, unit), unit or "-", st]
-            for name, label, v, s, unit, st in calibration_view.rows(data)]
-    rep.table(rows, ["parameter", "", "value", "σ", "unit", "status"], caption="Estimated biases (Habib Eq. 8)")
-    reasons = [[n, (data["parameters"][n] or {}).get("reason", "")] for n in NAMES
-               if (data.get("parameters", {}).get(n) or {}).get("status") != "estimated"]
-    if reasons:
-        rep.table(reasons, ["parameter", "why held fixed"], caption="Fixed parameters (Habib Section 2.2)")
-    prs = [[p.get("pair"), " / ".join(p.get("strips", [])), p.get("relation"), p.get("n_after"),
-            p.get("rms_before"), p.get("rms_after")] for p in data.get("pairs") or []]
-    if prs:
-        rep.table(prs, ["pair", "strips", "relation", "point-patch pairs", "RMS before (m)", "RMS after (m)"],
-                  caption="Strip pairs")
+    """HTML report of a calibration: the engine's report sections (values with sigmas in
+    arc-seconds, sources of the sigmas, pairs, bias and error model, warnings) and the plots."""
+    res = bridge.engine("calibration").CalibrationResult.from_dict(data)
+    rep = bridge.engine("quality").calibration_report(res, bridge.engine("report").Report("LiDAR system calibration"))
     if png_path and os.path.isfile(png_path):
         rep.figure(png_path, "Strip-pair discrepancies before/after, and the estimates per iteration")
-    for w in data.get("warnings") or []:
-        rep.warning(w)
     return rep
 
 

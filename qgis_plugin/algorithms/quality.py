@@ -6,14 +6,6 @@ accuracy: check points against the strips' TIN surfaces (Habib Table 4). With a 
 everything is reported before and after the Habib Eq. 13 reconstruction, plus a profile
 across a building (Habib Figure 4). The numbers are the engine's; this module only maps
 Processing parameters to :func:`lidarcal.quality.assess_quality` and its outputs.
-
-Decision: while ``lidarcal.quality.assess_quality`` is not available (the module is being
-written), a simpler report is made from public engine pieces: for each overlapping pair
-(``overlap_fraction``) a subsample of the first strip is paired with TIN patches of the
-second (``point_to_patch``, triangle normals as in Habib §2.3.1) and the RMS normal distance
-is reported, before and after the calibration (Eq. 13, ``apply_calibration``); check points
-are compared with the mean height of the strip points within 1 m. The ``METHOD`` output says
-which one ran ('icpatch' or 'overlap').
 """
 from qgis.core import (QgsProcessingException, QgsProcessingOutputNumber, QgsProcessingOutputString,
                        QgsProcessingParameterBoolean,
@@ -26,77 +18,6 @@ from ..deps import LazyModule
 from .base import CALIB_FILTER, CONTROL_FILTER, LidarcalAlgorithm, TRAJ_FILTER, tr, warn
 
 np = LazyModule("numpy")  # imported on first use, never at plugin load
-
-
-def _overlap_rms(a, b, max_distance, sample, tin):
-    corr = bridge.engine("correspondence")
-    pa = a[::max(1, a.shape[0] // sample)]
-    d = np.asarray(corr.point_to_patch(pa, b, max_distance=max_distance, tin=tin, normal="triangle").distance)
-    return (float(np.sqrt(np.mean(d ** 2))) if d.size else float("nan")), int(d.size)
-
-
-def _control_dz(xyz, control_xyz, radius=1.0):
-    """Mean strip height within ``radius`` of each check point minus its height (NaN if none)."""
-    from scipy.spatial import cKDTree
-    ok = np.isfinite(control_xyz).all(axis=1)
-    out = np.full(control_xyz.shape[0], np.nan)
-    if not ok.any():
-        return out
-    hits = cKDTree(xyz[:, :2]).query_ball_point(control_xyz[ok, :2], r=radius)
-    counts = np.array([len(h) for h in hits])
-    flat = np.concatenate([np.asarray(h, int) for h in hits]) if counts.sum() else np.zeros(0, int)
-    sums = np.bincount(np.repeat(np.arange(len(hits)), counts), weights=xyz[flat, 2], minlength=len(hits))
-    out[np.flatnonzero(ok)] = np.where(counts > 0, sums / np.maximum(counts, 1), np.nan) - control_xyz[ok, 2]
-    return out
-
-
-def overlap_quality(alg, strips, traj, ctrl, cal, pairs_text, max_distance, max_points, feedback):
-    """The simple report of the module docstring -> (Report, outputs dict)."""
-    from scipy.spatial import Delaunay
-    corr = bridge.engine("correspondence")
-    cancel = bridge.cancel_for(feedback)
-    states = [("before", [s.xyz for s in strips])]
-    if cal:
-        calib = bridge.engine("calibration")
-        result = calib.CalibrationResult.load(cal)
-        after = []
-        for s in strips:
-            cancel.check()
-            after.append(calib.apply_calibration(s, traj, result)[0])
-        states.append(("after", after))
-    n = len(strips)
-    if pairs_text.lower() == "auto":
-        todo = [(i, j) for i in range(n) for j in range(i + 1, n)
-                if corr.overlap_fraction(strips[i].xyz, strips[j].xyz) >= 0.05]
-    else:
-        try:
-            todo = [tuple(int(v) - 1 for v in item.split("-")) for item in pairs_text.split(",") if item.strip()]
-        except ValueError:
-            raise alg.error("pairs must be 'auto' or like '1-2,3-4', got %r" % pairs_text)
-    out, rows = {"N_PAIRS": len(todo), "METHOD": "overlap"}, []
-    for state, clouds in states:
-        rms_all, tins = [], {}
-        for k, (i, j) in enumerate(todo):
-            cancel.check()
-            if j not in tins:
-                tins[j] = Delaunay(clouds[j][:, :2])
-            rms, m = _overlap_rms(clouds[i], clouds[j], max_distance, max_points, tins[j])
-            rms_all.append(rms)
-            rows.append(["%d-%d" % (i + 1, j + 1), state, m, rms])
-            feedback.setProgress(90.0 * (len(rows)) / max(len(todo) * len(states), 1))
-        out["RMS_" + state.upper()] = float(np.sqrt(np.nanmean(np.square(rms_all)))) if rms_all else float("nan")
-        dz = np.concatenate([_control_dz(c, ctrl.xyz) for c in clouds]) if ctrl is not None else np.zeros(0)
-        dz = dz[np.isfinite(dz)]
-        out["CONTROL_RMSE_" + state.upper()] = float(np.sqrt(np.mean(dz ** 2))) if dz.size else float("nan")
-    for key in ("RMS_AFTER", "CONTROL_RMSE_AFTER"):
-        out.setdefault(key, float("nan"))
-    page = bridge.engine("report").Report("Strip quality: overlap discrepancies")
-    page.paragraph("RMS point-to-patch normal distance between overlapping strips (Habib Section 2.3.1) "
-                   "and check-point height differences; before%s the calibration." % (" and after" if cal else ""))
-    page.table(rows, ["pair", "state", "point-patch pairs", "RMS normal distance (m)"], caption="Strip pairs")
-    page.table([[st, out["RMS_" + st.upper()], out["CONTROL_RMSE_" + st.upper()]] for st, _ in states],
-               ["state", "pair RMS (m)", "check-point RMSE Z (m)"], caption="Summary")
-    return page, out
 
 
 def summary(result):
@@ -149,7 +70,7 @@ class StripQualityReport(LidarcalAlgorithm):
                             ("CONTROL_RMSE_AFTER", "Check-point RMSE Z after calibration (m)"),
                             ("N_PAIRS", "Strip pairs assessed")):
             self.addOutput(QgsProcessingOutputNumber(name, tr(label)))
-        self.addOutput(QgsProcessingOutputString("METHOD", tr("Method ('icpatch' or 'overlap')")))
+        self.addOutput(QgsProcessingOutputString("METHOD", tr("Method (ICPatch, Habib Section 2.4)")))
 
     @staticmethod
     def error(message):
@@ -173,12 +94,6 @@ class StripQualityReport(LidarcalAlgorithm):
         maxd = self.parameterAsDouble(parameters, "MAX_DISTANCE", context)
         maxp = self.parameterAsInt(parameters, "MAX_POINTS", context)
         out = self.parameterAsFileOutput(parameters, "OUTPUT", context)
-        if not hasattr(quality, "assess_quality"):
-            feedback.pushInfo(tr("lidarcal.quality.assess_quality is not available: simple overlap statistics"))
-            control = bridge.engine("io.control").read_control(ctrl) if ctrl else None
-            page, res = overlap_quality(self, strips, traj, control, cal, pairs, maxd, maxp, feedback)
-            self.write_output(out, page.save)
-            return dict(res, OUTPUT=out)
         result = quality.assess_quality(
             strips, traj, control=ctrl, calibration=cal, pairs=pairs,
             progress=bridge.progress_for(feedback, 0.0, 0.95), cancel=bridge.cancel_for(feedback),
