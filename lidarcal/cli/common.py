@@ -92,20 +92,11 @@ def run_files(args=None, *, inputs=(), lists=(), outputs=(), folders=()):
     ``inputs``/``outputs``/``folders``: (label, path) pairs (None paths skipped); ``lists``:
     (label, paths) lists in which a file may not appear twice. The trajectory of ``args`` is
     added as an input when present."""
-    from ..io.outputs import RunFiles
+    from ..io.outputs import run_files as files
 
-    rf = RunFiles()
-    for label, paths in lists:
-        rf.input_list(label, paths)
-    for label, p in inputs:
-        rf.input(label, p)
     if args is not None and getattr(args, "trajectory", None):
-        rf.input("--trajectory", args.trajectory)
-    for label, p in outputs:
-        rf.output(label, p)
-    for label, p in folders:
-        rf.folder(label, p)
-    return rf.check()
+        inputs = list(inputs) + [("--trajectory", args.trajectory)]
+    return files(inputs=inputs, lists=lists, outputs=outputs, folders=folders).check()
 
 
 def dropped_control(control, strips, warn: bool = True) -> dict:

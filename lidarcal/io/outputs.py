@@ -177,27 +177,9 @@ class RunFiles:
             yield tx
 
 
-def guard(inputs=(), outputs=(), folders=(), groups=()) -> RunFiles:
-    """Build a :class:`RunFiles` from (label, path) pairs and :meth:`~RunFiles.check` it."""
-    rf = RunFiles()
-    for label, p in inputs:
-        rf.input(label, p)
-    for label, paths in groups:
-        rf.input_list(label, paths)
-    for label, p in outputs:
-        rf.output(label, p)
-    for label, p in folders:
-        rf.folder(label, p)
-    return rf.check()
-
-
-def check_parameters(inputs=(), lists=(), outputs=(), folders=(), numbers=None) -> RunFiles:
-    """The guard for an adapter's parameters (the Processing algorithms): ``inputs``/``outputs``/
-    ``folders`` (name, path), ``lists`` (name, [paths]) in which no file may appear twice,
-    ``numbers`` name -> (value, default) checked with :mod:`lidarcal.options` by their names (a
-    value equal to its default passes: defaults may be sentinels such as 0 = automatic)."""
-    from ..options import check_parameter_numbers
-
+def run_files(inputs=(), lists=(), outputs=(), folders=()) -> RunFiles:
+    """A :class:`RunFiles` of (label, path) pairs (``lists``: (label, [paths]) in which no file
+    may appear twice), not yet checked."""
     rf = RunFiles()
     for label, paths in lists:
         rf.input_list(label, paths)
@@ -207,6 +189,22 @@ def check_parameters(inputs=(), lists=(), outputs=(), folders=(), numbers=None) 
         rf.output(label, p)
     for label, p in folders:
         rf.folder(label, p)
+    return rf
+
+
+def guard(inputs=(), outputs=(), folders=(), groups=()) -> RunFiles:
+    """Build a :class:`RunFiles` from (label, path) pairs and :meth:`~RunFiles.check` it."""
+    return run_files(inputs=inputs, lists=groups, outputs=outputs, folders=folders).check()
+
+
+def check_parameters(inputs=(), lists=(), outputs=(), folders=(), numbers=None) -> RunFiles:
+    """The guard for an adapter's parameters (the Processing algorithms): ``inputs``/``outputs``/
+    ``folders`` (name, path), ``lists`` (name, [paths]) in which no file may appear twice,
+    ``numbers`` name -> (value, default) checked with :mod:`lidarcal.options` by their names (a
+    value equal to its default passes: defaults may be sentinels such as 0 = automatic)."""
+    from ..options import check_parameter_numbers
+
+    rf = run_files(inputs=inputs, lists=lists, outputs=outputs, folders=folders)
     rf.check(inputs_exist=False)
     check_parameter_numbers(numbers or {})
     return rf

@@ -28,7 +28,12 @@ def default_cell(xy: np.ndarray, points_per_cell: float = 4.0) -> float:
     """
     n = xy.shape[0]
     step = max(1, n // 300_000)
-    sub = xy[::step]
+    return default_cell_from_sample(xy[::step], step, points_per_cell)
+
+
+def default_cell_from_sample(sub, step, points_per_cell=4.0) -> float:
+    """:func:`default_cell` from its subsample ``sub = xy[::step]`` (also the streamed
+    correction's first pass, :mod:`lidarcal.radiometry.streamed`)."""
     m = sub.shape[0]
     mn, mx = sub.min(axis=0), sub.max(axis=0)
     span = np.maximum(mx - mn, 1e-6)

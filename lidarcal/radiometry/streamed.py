@@ -37,7 +37,7 @@ import numpy as np
 from ..errors import InputError
 from ..io.chunked import DEFAULT_CHUNK, ChunkWriter, OffsetOverflow, open_chunks
 from ..progress import check, tick
-from .normals import normals_from_moments
+from .normals import default_cell_from_sample, normals_from_moments
 from .strips import EXTRA_DIMS
 
 log = logging.getLogger(__name__)
@@ -78,19 +78,6 @@ class _Line:
         self.hi = np.maximum(self.hi, xyz[:, :2].max(axis=0))
         rows = xyz if self.total is None else np.vstack([self.total[None, :], xyz])
         self.total = np.add.reduce(rows, axis=0)
-
-
-def _default_cell_from_sample(sub, step, points_per_cell=4.0):
-    """:func:`lidarcal.radiometry.normals.default_cell` from its subsample ``xy[::step]``."""
-    m = sub.shape[0]
-    mn, mx = sub.min(axis=0), sub.max(axis=0)
-    span = np.maximum(mx - mn, 1e-6)
-    cell = max(float(np.sqrt(points_per_cell * span[0] * span[1] / max(m, 1))), 1e-3)
-    ij = np.floor((sub - mn) / cell).astype(np.int64)
-    w = int(ij[:, 0].max()) + 1
-    occupied = int(np.count_nonzero(np.bincount(ij[:, 1] * w + ij[:, 0])))
-    density = m / (occupied * cell * cell)
-    return float(np.sqrt(points_per_cell / (density * step)))
 
 
 def _source_ids(c):
@@ -140,7 +127,7 @@ def _first_pass(path, chunk_size, normal_cell, points_per_cell=4.0):
                     counts[k] += xy.shape[0]
     if normal_cell is None:
         for k, v in lines.items():
-            v.cell = _default_cell_from_sample(np.vstack(v.sample), max(1, v.n // _SAMPLE), points_per_cell)
+            v.cell = default_cell_from_sample(np.vstack(v.sample), max(1, v.n // _SAMPLE), points_per_cell)
             v.sample = []
     for v in lines.values():
         if normal_cell is not None:
