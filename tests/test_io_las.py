@@ -109,3 +109,17 @@ def test_failed_las_write_keeps_old_file(tmp_path, real_data):
         write_las(target, s, dims={"intensity": np.zeros(3)})
     assert target.read_bytes() == b"old"
     assert [p.name for p in tmp_path.iterdir()] == ["o.las"]
+
+
+def test_write_las_moves_the_offset_when_coordinates_would_overflow(tmp_path):
+    """Corrected coordinates thousands of km from the template's offset: the offset moves and
+    every coordinate is written to within half the scale (laspy's point record keeps its own
+    offsets; writing with the old ones put the points 2,147 km off)."""
+    n = 1000
+    xyz = np.column_stack([np.linspace(500000, 500100, n), np.linspace(4e6, 4e6 + 100, n),
+                           np.linspace(100, 120, n)])
+    src = read_las(new_las(tmp_path / "a.laz", xyz, gps_time=np.linspace(0, 10, n)))
+    moved = xyz + np.array([2_500_000.0, 11_000.0, 0.0])
+    back = read_las(write_las(tmp_path / "b.laz", src, xyz=moved))
+    assert np.abs(back.xyz - moved).max() <= 0.5 * 0.001 + 1e-9
+    assert np.array_equal(back.gps_time, src.gps_time)

@@ -273,6 +273,10 @@ def _fit_offsets(las, xyz: np.ndarray) -> None:
     limit = 2 ** 31 - 2
     if np.any((lo - offsets) / scales < -limit) or np.any((hi - offsets) / scales > limit):
         h.offsets = np.floor((lo + hi) / 2.0)
+        # the point record keeps its own copy of the offsets, and laspy's writer rescales the raw
+        # integers from it to the header's: both must hold the new offsets (the raw X, Y, Z are
+        # then computed against them by _set_xyz)
+        las.points.offsets = np.array(h.offsets, dtype=float)
 
 
 def _set_xyz(las, xyz: np.ndarray) -> None:
