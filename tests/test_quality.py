@@ -463,3 +463,24 @@ def test_bcit_true_biases_shrink_discrepancies(bcit_mission):
     assert np.linalg.norm(after.params[:3]) < np.linalg.norm(before.params[:3])
     # the roll bias separates opposite strips across track by about 2 H droll (> 0.5 m here)
     assert np.linalg.norm(before.params[:2]) > 0.5 > 2 * np.linalg.norm(after.params[:2])
+
+
+def test_a_calibration_result_is_applied_as_apply_does(small_mission, mission_window):
+    """With a calibration made in the full-attitude mode (NGA Eq. 3 partials), the strips after
+    calibration are the points `lidarcal apply` writes, not Eq. 8's: the same ICPatch results
+    as the corrected strips from apply_calibration, and different from Eq. 8's by the model."""
+    from lidarcal.biasmodel import PARAM_NAMES
+    from lidarcal.calibration import CalibrationResult, apply_calibration
+    from lidarcal.trajectory import read_trajectory
+
+    traj = read_trajectory(small_mission.sbet_path, crs=mission_window[0].crs)
+    assert traj.has_attitude
+    res = CalibrationResult(delta=[small_mission.biases[n] for n in PARAM_NAMES], covariance=np.zeros((8, 8)),
+                            estimability={"bias_model": {"kind": "full-attitude", "reason": "test"}})
+    strips = mission_window[:2]
+    fixed = [apply_calibration(s, traj, res)[0] for s in strips]
+    kw = dict(pairs="1-2", profile=False, icpatch={"max_points": 4000})
+    a = assess_quality(strips, traj, calibration=res, **kw)
+    b = assess_quality(strips, corrected=fixed, **kw)
+    ta, tb = a.pairs[0]["after"], b.pairs[0]["after"]
+    assert ta.rms_before == tb.rms_before and np.array_equal(ta.params, tb.params)

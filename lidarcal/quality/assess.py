@@ -378,12 +378,20 @@ def assess_quality(strips, trajectory=None, control=None, calibration=None, pair
         if trajectory is None:
             raise InputError("applying a calibration needs the trajectory (Habib Eq. 13 uses each point's "
                              "x, z, k, beta): pass --trajectory")
+        from ..calibration import CalibrationResult, apply_calibration
         from ..trajectory import strip_geometry
 
+        # a calibration result is applied as `lidarcal apply` does (its bias model: Habib Eq. 8,
+        # or the full attitude where it was calibrated with it); bare biases by Eq. 8
+        res = calibration if isinstance(calibration, CalibrationResult) else (
+            CalibrationResult.load(calibration) if isinstance(calibration, (str, Path)) else
+            CalibrationResult.from_dict(calibration) if isinstance(calibration, dict) and "parameters" in calibration
+            else None)
         after = []
         for i, s in enumerate(strips):
             check(cancel)
-            after.append(reconstruct(s.xyz, strip_geometry(s, trajectory, dt=dt), delta))
+            after.append(apply_calibration(s, trajectory, res)[0] if res is not None else
+                         reconstruct(s.xyz, strip_geometry(s, trajectory, dt=dt), delta))
             tick(progress, 0.1 * (i + 1) / len(strips), f"reconstructed {names[i]}")
         result.calibration = {"source": cal_desc, "dt": dt, "delta": dict(zip(PARAM_NAMES, map(float, delta)))}
     if corrected is not None:
