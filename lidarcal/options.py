@@ -217,14 +217,10 @@ class AtmosphereOptions(_Validated):
 
 
 @dataclass(frozen=True)
-class IntensityOptions(_Validated):
-    """Options of :func:`lidarcal.radiometry.correct_by_source` (Habib Eq. 35-36)."""
+class IntensityOptions(AtmosphereOptions):
+    """Options of :func:`lidarcal.radiometry.correct_by_source` (Habib Eq. 35-36): the
+    atmosphere's and the range, incidence and pulse-rate normalisation's."""
 
-    visibility_km: float = 23.0
-    wavelength_um: float = 1.064
-    temperature_c: float = 15.0
-    pressure_kpa: float = 101.325
-    humidity_pct: float = 40.0
     reference_range: Optional[float] = None
     range_exponent: float = 2.0
     max_incidence_deg: float = 80.0
