@@ -9,7 +9,7 @@ import logging
 from pathlib import Path
 
 from .common import (add_scale, add_trajectory, check_crs, check_numbers, check_times, dask_client,
-                     dropped_control, load_trajectory_for, progress_bar, run_files)
+                     dropped_control, load_trajectory_for, progress_bar, run_files, sidecar_outputs)
 
 log = logging.getLogger(__name__)
 
@@ -178,13 +178,10 @@ def run_calibrate(args) -> int:
 
 def run_apply(args) -> int:
     from ..calibration import CalibrationResult, apply_calibration
-    from ..csm.precomputed import SIDECAR_SUFFIX
     from ..io.las import read_las
 
     rf = run_files(args, inputs=[("input", args.input), ("--calibration", args.calibration)],
-                   outputs=[("output", args.output)]
-                   + ([("covariance sets sidecar", str(args.output) + SIDECAR_SUFFIX)]
-                      if args.covariance_sets else []))
+                   outputs=[("output", args.output)] + sidecar_outputs(args))
     check_crs(args)
     check_numbers(args, "chunk_size")
     res = CalibrationResult.load(args.calibration)

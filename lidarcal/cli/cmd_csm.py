@@ -1,7 +1,8 @@
 """``lidarcal tpu``: per-point total propagated uncertainty (NGA.SIG.0004 Appendix A, Eq. A-3)."""
 from __future__ import annotations
 
-from .common import add_scale, add_trajectory, check_crs, check_numbers, dask_client, progress_bar, run_files
+from .common import (add_scale, add_trajectory, check_crs, check_numbers, dask_client, progress_bar, run_files,
+                     sidecar_outputs)
 
 
 def register(subparsers):
@@ -26,15 +27,12 @@ def register(subparsers):
 
 
 def run(args) -> int:
-    from ..csm.precomputed import SIDECAR_SUFFIX
     from ..csm.tpu import load_uncertainty, tpu_file
     from ..errors import InputError
     from ..options import check
 
     rf = run_files(args, inputs=[("input", args.input), ("--uncertainty", args.uncertainty)],
-                   outputs=[("output", args.output)]
-                   + ([("covariance sets sidecar", str(args.output) + SIDECAR_SUFFIX)]
-                      if args.covariance_sets else []))
+                   outputs=[("output", args.output)] + sidecar_outputs(args))
     check_crs(args)
     check_numbers(args, "set_step")
     unc = load_uncertainty(args.uncertainty)

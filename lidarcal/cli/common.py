@@ -99,6 +99,14 @@ def run_files(args=None, *, inputs=(), lists=(), outputs=(), folders=()):
     return files(inputs=inputs, lists=lists, outputs=outputs, folders=folders).check()
 
 
+def sidecar_outputs(args) -> list:
+    """The covariance-sets sidecar of ``args.output`` as an output of the run, when
+    ``--covariance-sets`` asks for it (NGA Appendix B; :mod:`lidarcal.csm.precomputed`)."""
+    from ..csm.precomputed import SIDECAR_SUFFIX
+
+    return [("covariance sets sidecar", str(args.output) + SIDECAR_SUFFIX)] if args.covariance_sets else []
+
+
 def dropped_control(control, strips, warn: bool = True) -> dict:
     """Control points the calibration cannot use: without a finite x, y and z, or farther than
     5 m from every strip point (outside the strips). Counted for the warning and calibration.json."""

@@ -35,6 +35,20 @@ def _flight_heading(strip) -> float:
 
 
 
+def _as_result(calibration):
+    """The :class:`CalibrationResult` of a result, a calibration.json path or its dict; None for
+    bare biases (a name -> value dict or an (8,) array) and for no calibration."""
+    from ..calibration import CalibrationResult
+
+    if isinstance(calibration, CalibrationResult):
+        return calibration
+    if isinstance(calibration, (str, Path)):
+        return CalibrationResult.load(calibration)
+    if isinstance(calibration, dict) and "parameters" in calibration:
+        return CalibrationResult.from_dict(calibration)
+    return None
+
+
 def _calibration_delta(calibration):
     """(delta (8,), dt, description) from a CalibrationResult, a calibration.json path, a dict
     (calibration JSON or name -> value) or an (8,) array."""
@@ -367,7 +381,10 @@ def assess_quality(strips, trajectory=None, control=None, calibration=None, pair
         raise InputError("no strips were given; pass one or more LAS/LAZ strips")
     strips = [s for p in strips for s in ([p] if isinstance(p, Strip) else read_strips([p]))]
     names = [s.name or f"strip{i + 1}" for i, s in enumerate(strips)]
-    delta, dt, cal_desc = _calibration_delta(calibration)
+    res = _as_result(calibration)           # read once; applied as `lidarcal apply` does
+    delta, dt, cal_desc = _calibration_delta(res if res is not None else calibration)
+    if isinstance(calibration, (str, Path)):
+        cal_desc = str(calibration)
     if isinstance(trajectory, (str, Path)):
         from ..trajectory import read_trajectory
 
@@ -378,15 +395,11 @@ def assess_quality(strips, trajectory=None, control=None, calibration=None, pair
         if trajectory is None:
             raise InputError("applying a calibration needs the trajectory (Habib Eq. 13 uses each point's "
                              "x, z, k, beta): pass --trajectory")
-        from ..calibration import CalibrationResult, apply_calibration
+        from ..calibration import apply_calibration
         from ..trajectory import strip_geometry
 
         # a calibration result is applied as `lidarcal apply` does (its bias model: Habib Eq. 8,
         # or the full attitude where it was calibrated with it); bare biases by Eq. 8
-        res = calibration if isinstance(calibration, CalibrationResult) else (
-            CalibrationResult.load(calibration) if isinstance(calibration, (str, Path)) else
-            CalibrationResult.from_dict(calibration) if isinstance(calibration, dict) and "parameters" in calibration
-            else None)
         after = []
         for i, s in enumerate(strips):
             check(cancel)
