@@ -81,11 +81,29 @@ def correction(geom, delta, S: float = 1.0) -> np.ndarray:
     d = np.asarray(delta, float)
     d = d.reshape(8) if d.ndim == 1 else d.reshape(-1, 8).T
     dX, dY, dZ, dw, dphi, dk, dr, dS = d
-    c, s = np.cos(k), np.sin(k)
-    sb = S * beta
-    lat = dX + z * dphi - np.sin(sb) * dr + z * beta * dS       # along u (lateral)
-    along = dY - z * dw + x * dk                                  # along d (flight direction)
-    up = dZ - x * dphi - np.cos(sb) * dr - x * beta * dS
+    sb = beta if S == 1.0 else S * beta          # 1.0 * beta is beta, bit for bit
+    # the three body-frame components, term by term in the order of the formulas above
+    # (in place: the same floating-point operations, fewer temporaries)
+    lat = z * dphi                          # lat = dX + z dphi - sin(Sb) dr + z beta dS (along u)
+    lat += dX
+    tmp = np.sin(sb)
+    tmp *= dr
+    lat -= tmp
+    np.multiply(z, beta, out=tmp)
+    tmp *= dS
+    lat += tmp
+    along = z * dw                          # along = dY - z dw + x dk (flight direction)
+    np.subtract(dY, along, out=along)
+    np.multiply(x, dk, out=tmp)
+    along += tmp
+    up = x * dphi                           # up = dZ - x dphi - cos(Sb) dr - x beta dS
+    np.subtract(dZ, up, out=up)
+    np.cos(sb, out=tmp)
+    tmp *= dr
+    up -= tmp
+    np.multiply(x, beta, out=tmp)
+    tmp *= dS
+    up -= tmp
     if is_full(geom):      # full attitude: body-frame displacement rotated by R_att (NGA Eq. 3)
         y = np.asarray(geom.y, float)
         lat = lat - y * dk
@@ -93,11 +111,25 @@ def correction(geom, delta, S: float = 1.0) -> np.ndarray:
         L, D, U = _rotation_columns(geom.roll, geom.pitch, geom.heading)
         return (np.broadcast_to(lat, x.shape)[:, None] * L + np.broadcast_to(along, x.shape)[:, None] * D
                 + np.broadcast_to(up, x.shape)[:, None] * U)
+    c, s = _cos_sin(geom, k)
     out = np.empty((x.size, 3))
-    out[:, 0] = c * lat - s * along
-    out[:, 1] = s * lat + c * along
+    np.multiply(c, lat, out=out[:, 0])
+    np.multiply(s, along, out=tmp)
+    out[:, 0] -= tmp
+    np.multiply(s, lat, out=out[:, 1])
+    np.multiply(c, along, out=tmp)
+    out[:, 1] += tmp
     out[:, 2] = up
     return out
+
+
+def _cos_sin(geom, k):
+    """cos k, sin k: those :func:`lidarcal.trajectory.point_geometry` computed when ``geom`` is
+    its (unchanged) output, else computed here."""
+    cached = getattr(geom, "_cos_sin_k", None)
+    if cached is not None and cached[0] is getattr(geom, "k", None):
+        return cached[1], cached[2]
+    return np.cos(k), np.sin(k)
 
 
 def reconstruct(xyz, geom, delta, S: float = 1.0) -> np.ndarray:

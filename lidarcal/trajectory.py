@@ -55,7 +55,20 @@ def detect_time_system(t) -> str:
 
 
 def _wrap(a):
-    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
+    """Angles to [-pi, pi): ``(a + pi) % (2 pi) - pi``.
+
+    For arrays, the remainder (slow in numpy) is taken only where ``a + pi`` is outside
+    ``(0, 2 pi)``; inside, ``fmod`` returns its argument exactly, so the result is the same
+    number bit for bit (tested against the formula)."""
+    a = np.asarray(a)
+    if a.ndim == 0 or a.dtype != np.float64:
+        return (a + np.pi) % (2 * np.pi) - np.pi
+    b = a + np.pi
+    out = ~((b > 0.0) & (b < 2 * np.pi))
+    if out.any():
+        b[out] = np.remainder(b[out], 2 * np.pi)
+    b -= np.pi
+    return b
 
 
 @dataclass
@@ -139,14 +152,18 @@ class Trajectory:
                 "overlap in time; check that this trajectory belongs to these points and that both use "
                 "the same GPS time system (week seconds or adjusted standard time)")
         tol = 0.5 * self.sample_interval
-        outside = (t < a - tol) | (t > b + tol)
-        if outside.any():
+        finite = np.isfinite(t0) and np.isfinite(t1)     # (min and max are NaN when a time is)
+        inside = finite and t0 >= a - tol and t1 <= b + tol
+        outside = None if inside else (t < a - tol) | (t > b + tol)
+        if outside is not None and outside.any():
             raise TimeSpanError(
                 f"{int(outside.sum())} of {t.size} {what} (GPS time {t0:.3f}-{t1:.3f} s) lie outside the "
                 f"trajectory ({a:.3f}-{b:.3f} s); use a trajectory that covers the whole flight line")
         gap = max(10 * self.sample_interval, 0.5) if max_gap is None else max_gap
         steps = np.diff(self.time)
         big = np.nonzero(steps > gap)[0]
+        if big.size and finite:     # only the gaps within [t0, t1] can hold points
+            big = big[(self.time[big + 1] > t0) & (self.time[big] <= t1)]
         if big.size:
             i = np.searchsorted(self.time, t, side="right") - 1
             bad = np.isin(i, big)
@@ -158,20 +175,38 @@ class Trajectory:
                     "trajectory or drop those points")
 
     # --- interpolation ----------------------------------------------------------------
+    def _steps(self):
+        """Per-sample differences ``(T[j+1] - T[j], xyz[j+1] - xyz[j])``, computed once (they are
+        the numbers the per-point formula takes, so interpolation is unchanged bit for bit).
+        The cache is keyed on the arrays' identity: assigning new ``time``/``xyz`` refreshes it."""
+        c = self.__dict__.get("_steps_cache")
+        if c is None or c[0] is not self.time or c[1] is not self.xyz:
+            c = (self.time, self.xyz, self.time[1:] - self.time[:-1], self.xyz[1:] - self.xyz[:-1])
+            self.__dict__["_steps_cache"] = c
+        return c[2], c[3]
+
     def _bracket(self, t):
-        """Index of the sample before each time and the interpolation weight (clamped at the ends)."""
+        """Index of the sample before each time and the interpolation weight (clamped at the ends).
+
+        The index is ``searchsorted(T, t, 'right') - 1``; for times in order (the points of a
+        strip are) it is found from the few samples the times span (:func:`_sorted_index`),
+        the same integers at a fraction of the cost."""
         T = self.time
-        i = np.clip(np.searchsorted(T, t, side="right") - 1, 0, T.size - 2)
-        w = np.clip((t - T[i]) / (T[i + 1] - T[i]), 0.0, 1.0)
+        i = _sorted_index(T, t)
+        if i is None:
+            i = np.searchsorted(T, t, side="right") - 1
+        np.clip(i, 0, T.size - 2, out=i)
+        dT, _ = self._steps()
+        w = t - np.take(T, i)
+        w /= np.take(dT, i)
+        np.clip(w, 0.0, 1.0, out=w)
         return i, w
 
     def position(self, t) -> np.ndarray:
         """Linearly interpolated positions (N, 3) at times ``t`` (held constant beyond the ends)."""
         t = np.asarray(t, float)
         i, w = self._bracket(t)
-        p0 = self.xyz[i]
-        p0 += w[:, None] * (self.xyz[i + 1] - p0)
-        return p0
+        return _lerp_rows(self.xyz, self._steps()[1], i, w)
 
     def _angle(self, values, t):
         if values is None:
@@ -206,10 +241,8 @@ class Trajectory:
         t = np.asarray(t, float)
         pos_s, vel_s = self._sample_lines(dt)
         i, w = self._bracket(t)
-        vel = vel_s[i]
-        vel += w[:, None] * (vel_s[i + 1] - vel)
-        pos = pos_s[i]
-        pos += w[:, None] * (pos_s[i + 1] - pos)
+        vel = _lerp_rows(vel_s, vel_s[1:] - vel_s[:-1], i, w)
+        pos = _lerp_rows(pos_s, pos_s[1:] - pos_s[:-1], i, w)
         return pos, vel
 
     def _sample_lines(self, dt: float):
@@ -243,6 +276,32 @@ class Trajectory:
         vel = (n[:, None] * stp - s1[:, None] * sp) / den[:, None]
         pos = (sp - vel * s1[:, None]) / n[:, None]
         return pos, vel
+
+
+def _sorted_index(T, t, min_points: int = 64):
+    """``searchsorted(T, t, side='right') - 1`` for times ``t`` in non-decreasing order, found by
+    searching the samples' times among the points' (a few hundred searches for a chunk, and
+    one ``np.repeat``) rather than each point among the samples; None when ``t`` is not in
+    order (or holds NaN), so the caller searches point by point."""
+    n = t.size
+    if n < min_points or t.ndim != 1 or not bool(np.all(t[1:] >= t[:-1])):
+        return None
+    lo = int(np.searchsorted(T, t[0], side="right")) - 1
+    hi = int(np.searchsorted(T, t[-1], side="right")) - 1
+    # the points of sample j (T[j] <= t < T[j+1]) start at the first t >= T[j]
+    starts = np.searchsorted(t, T[lo + 1:hi + 1], side="left")
+    counts = np.diff(np.concatenate(([0], starts, [n])))
+    return np.repeat(np.arange(lo, hi + 1, dtype=np.intp), counts)
+
+
+def _lerp_rows(values, steps, i, w):
+    """``values[i] + w * (values[i + 1] - values[i])`` row-wise, with ``steps`` the per-row
+    differences ``values[1:] - values[:-1]`` (the same numbers; gathers by ``np.take``)."""
+    out = np.take(values, i, axis=0)
+    d = np.take(steps, i, axis=0)
+    d *= w[:, None]
+    out += d
+    return out
 
 
 def _ts_name(ts: str) -> str:
@@ -303,17 +362,30 @@ def point_geometry(xyz, t, trajectory: Trajectory, dt: float = 0.5, check: bool 
     if check:
         trajectory.check_covers(t, time_system=time_system)
     # the heading of the local line, fitted once per trajectory sample and interpolated (unwrapped)
-    _, vel_s = trajectory._sample_lines(dt)
-    k_s = np.unwrap(np.arctan2(-vel_s[:, 0], vel_s[:, 1]))
-    k = _wrap(np.interp(t, trajectory.time, k_s))
+    k = _wrap(np.interp(t, trajectory.time, _sample_headings(trajectory, dt)))
     firing = trajectory.position(t)
     d = xyz - firing
     c, s = np.cos(k), np.sin(k)
-    x = d[:, 0] * c + d[:, 1] * s
+    x = d[:, 0] * c
+    x += d[:, 1] * s
     z = d[:, 2]
     beta = np.arctan(x / np.where(z == 0, -1e-9, z))
     rng = np.sqrt(np.einsum("ij,ij->i", d, d))
-    return Geometry(x=x, z=z, k=k, beta=beta, range=rng, firing=firing)
+    g = Geometry(x=x, z=z, k=k, beta=beta, range=rng, firing=firing)
+    # cos k and sin k, for lidarcal.biasmodel.correction (the same numbers, not recomputed)
+    g._cos_sin_k = (k, c, s)
+    return g
+
+
+def _sample_headings(trajectory: Trajectory, dt: float) -> np.ndarray:
+    """Unwrapped heading ``k = atan2(-dX, dY)`` of the local line at every trajectory sample
+    (docs/conventions.md Section 1), cached with the lines."""
+    cache = trajectory.__dict__.setdefault("_heading_cache", {})
+    key = float(dt)
+    if key not in cache:
+        _, vel_s = trajectory._sample_lines(dt)
+        cache[key] = np.unwrap(np.arctan2(-vel_s[:, 0], vel_s[:, 1]))
+    return cache[key]
 
 
 def strip_geometry(strip, trajectory: Trajectory, dt: float = 0.5) -> Geometry:

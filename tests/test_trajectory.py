@@ -141,3 +141,71 @@ def test_control_points(tmp_path):
     f3.write_text("id,x,y,z\nA,1,zz,3\n")
     with pytest.raises(InputError, match="line 2"):
         read_control(f3)
+
+
+def _reference_geometry(xyz, t, tr, dt=0.5):
+    """point_geometry as written before the fast paths (the per-point formulas of
+    docs/conventions.md Section 1), to check that those paths give the same numbers bit for bit."""
+    T = tr.time
+    i = np.clip(np.searchsorted(T, t, side="right") - 1, 0, T.size - 2)
+    w = np.clip((t - T[i]) / (T[i + 1] - T[i]), 0.0, 1.0)
+    firing = tr.xyz[i]
+    firing += w[:, None] * (tr.xyz[i + 1] - firing)
+    _, vel_s = tr._sample_lines(dt)
+    k = (np.interp(t, T, np.unwrap(np.arctan2(-vel_s[:, 0], vel_s[:, 1]))) + np.pi) % (2 * np.pi) - np.pi
+    d = xyz - firing
+    c, s = np.cos(k), np.sin(k)
+    x = d[:, 0] * c + d[:, 1] * s
+    z = d[:, 2]
+    beta = np.arctan(x / np.where(z == 0, -1e-9, z))
+    return firing, k, x, z, beta, np.sqrt(np.einsum("ij,ij->i", d, d))
+
+
+def test_fast_interpolation_is_bit_identical():
+    """The sorted-time bracket, np.take gathers, cached steps and the partial remainder of
+    _wrap give exactly the numbers of the per-point formulas (time order, shuffled, repeated
+    times, times on samples and beyond the ends; headings across +-pi); so does correction
+    with the cached cos k, sin k against the formula of Habib Eq. 8."""
+    from lidarcal.biasmodel import correction, design_matrix
+
+    rng = np.random.default_rng(3)
+    T = 1000.0 + np.cumsum(rng.uniform(0.004, 0.006, 3000))
+    ang = np.linspace(0.0, 6 * np.pi, T.size)              # circles: headings cross +-pi
+    xyz_t = np.column_stack([500.0 * np.cos(ang) + 3e5, 500.0 * np.sin(ang) + 5e6, 1000.0 + ang])
+    tr = Trajectory(time=T, xyz=xyz_t, time_system="week")
+    t = np.sort(np.r_[rng.uniform(T[0] - 0.002, T[-1] + 0.002, 20_000), T[100:110], T[100:110]])
+    for times in (t, rng.permutation(t)):
+        pts = np.column_stack([rng.uniform(2.9e5, 3.1e5, times.size), rng.uniform(4.9e6, 5.1e6, times.size),
+                               rng.uniform(0, 200, times.size)])
+        g = point_geometry(pts, times, tr, check=False)
+        ref = _reference_geometry(pts, times, tr)
+        for a, b in zip((g.firing, g.k, g.x, g.z, g.beta, g.range), ref):
+            assert np.array_equal(a, b)
+        delta = np.array([0.05, -0.03, 0.08, 1e-4, -2e-4, 1.5e-4, 0.02, 1e-4])
+        A = design_matrix(g.x, g.z, g.k, g.beta)
+        c_ref = np.einsum("nij,j->ni", A, delta)
+        got = correction(g, delta)
+        np.testing.assert_allclose(got, c_ref, rtol=0, atol=1e-12)
+        k, x, z, beta = g.k, g.x, g.z, g.beta
+        dX, dY, dZ, dw, dphi, dk, dr, dS = delta
+        lat = dX + z * dphi - np.sin(beta) * dr + z * beta * dS
+        along = dY - z * dw + x * dk
+        up = dZ - x * dphi - np.cos(beta) * dr - x * beta * dS
+        c, s = np.cos(k), np.sin(k)
+        assert np.array_equal(got, np.column_stack([c * lat - s * along, s * lat + c * along, up]))
+        assert np.array_equal(correction(g.subset(slice(None)), delta), got)   # recomputed cos, sin
+    # _wrap's remainder only where needed, NaN and the ends included
+    from lidarcal.trajectory import _wrap
+
+    a = np.r_[rng.uniform(-20, 20, 10_000), -np.pi, np.pi, 0.0, -0.0, np.nan, np.inf, 3 * np.pi]
+    assert np.array_equal(_wrap(a), (a + np.pi) % (2 * np.pi) - np.pi, equal_nan=True)
+
+
+def test_gap_check_only_looks_at_gaps_within_the_times():
+    gap = Trajectory(time=np.r_[np.arange(0, 10, 0.01), np.arange(20, 30, 0.01), np.arange(40, 50, 0.01)],
+                     xyz=np.zeros((3000, 3)) + np.arange(3000)[:, None], time_system="week")
+    gap.check_covers(np.array([21.0, 25.0]))
+    with pytest.raises(TimeSpanError, match=r"2 points fall in trajectory gaps \(the first from 29\.990"):
+        gap.check_covers(np.array([25.0, 35.0, 45.0, 36.0]))
+    with pytest.raises(TimeSpanError, match="gap"):
+        gap.check_covers(np.array([np.nan, 15.0, 5.0]))
