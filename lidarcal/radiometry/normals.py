@@ -154,9 +154,11 @@ def normals_from_moments(S, p, inverse, min_points, max_rms, max_offset):
     rough = ~(np.sqrt(np.maximum(lam[2], 0.0)) <= max_rms)
     bad = ~ok | collinear | rough | ~np.all(np.isfinite(normal), axis=1)
     normal[bad] = np.nan
-    out = normal[inverse]
+    out = np.take(normal, inverse, axis=0)          # normal[inverse] (np.take: the same rows, faster)
     # distance of each point from its block's plane: |n . p - n . centroid|
     d_cell = normal[:, 0] * mx + normal[:, 1] * my + normal[:, 2] * mz
-    offset = np.abs(np.einsum("ij,ij->i", p, out) - d_cell[inverse])
+    offset = np.einsum("ij,ij->i", p, out)
+    offset -= np.take(d_cell, inverse)
+    np.abs(offset, out=offset)
     out[~(offset <= max_offset)] = np.nan
     return out

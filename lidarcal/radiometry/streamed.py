@@ -179,10 +179,16 @@ def _dense_block_sums(xyz, ij, first, count, line, lo, hi, wl, hl):
     """Block sums (10, K) of the K occupied cells of the chunk's bounding box (plus one cell),
     on a dense local grid: the moments per cell by ``np.bincount`` over the window's points
     in the box (file order), the 3 x 3 block by shifted slices as ``grid_normals`` adds them."""
-    inside = np.all((ij >= lo) & (ij <= hi), axis=1)
+    inside = _in_box(ij, lo, hi, first, count)
     first = int(np.count_nonzero(inside[:first]))
-    xyz, ij = xyz[inside], ij[inside]
-    local = (ij[:, 1] - lo[1]) * wl + (ij[:, 0] - lo[0])
+    keep = np.flatnonzero(inside)
+    xyz = np.take(xyz, keep, axis=0)
+    col = np.take(ij[:, 1], keep)
+    col -= lo[1]
+    col *= wl
+    local = np.take(ij[:, 0], keep)
+    local -= lo[0]
+    local += col
     size = wl * hl
     p = xyz - line.c0
     M = np.empty((10, size))
@@ -199,6 +205,22 @@ def _dense_block_sums(xyz, ij, first, count, line, lo, hi, wl, hl):
     lut = np.full(size, -1, dtype=np.int64)
     lut[cells] = np.arange(cells.size)
     return B[:, cells], lut[local], p, first
+
+
+def _in_box(ij, lo, hi, first, count):
+    """``np.all((ij >= lo) & (ij <= hi), axis=1)`` column by column; the chunk's own points
+    ``first:first + count`` are inside by construction (the box is their cells plus one)."""
+    inside = np.empty(ij.shape[0], bool)
+    inside[first:first + count] = True
+    for a, b in ((0, first), (first + count, ij.shape[0])):
+        if b > a:
+            part = ij[a:b]
+            m = inside[a:b]
+            np.greater_equal(part[:, 0], lo[0], out=m)
+            m &= part[:, 0] <= hi[0]
+            m &= part[:, 1] >= lo[1]
+            m &= part[:, 1] <= hi[1]
+    return inside
 
 
 def _sparse_block_sums(xyz, ij, first, count, line):
@@ -330,7 +352,55 @@ def _whole_file(in_path, out_path, trajectory, options):
             "normal_cell": res.normal_cell, "streamed": False}
 
 
-def _main_pass(in_path, out_path, trajectory, chunk_size, lines, n, scale, progress, cancel, options):
+class _Pipeline:
+    """Read the next chunk and compress the previous one on two threads while the current one
+    is computed (laspy/lazrs and numpy release the GIL), as :func:`lidarcal.streaming.map_file`
+    does; the records are written in file order, one at a time. ``enabled=False``: in line."""
+
+    def __init__(self, writer, enabled: bool = True):
+        self.writer, self.enabled, self.n = writer, enabled, 0
+        self._ex = self._pending = None
+
+    def __enter__(self):
+        if self.enabled:
+            import concurrent.futures as cf
+
+            self._ex = cf.ThreadPoolExecutor(max_workers=2)
+        return self
+
+    def read_ahead(self, it):
+        if not self.enabled:
+            yield from it
+            return
+        nxt = self._ex.submit(next, it, None)
+        while True:
+            c = nxt.result()
+            if c is None:
+                return
+            nxt = self._ex.submit(next, it, None)
+            yield c
+
+    def write(self, rec):
+        self.n += len(rec)
+        if not self.enabled:
+            self.writer.write_record(rec)
+            return
+        if self._pending is not None:
+            self._pending.result()
+        self._pending = self._ex.submit(self.writer.write_record, rec)
+
+    def __exit__(self, etype, exc, tb):
+        try:
+            if self._pending is not None and etype is None:
+                self._pending.result()
+        finally:
+            if self._ex is not None:
+                self._ex.shutdown(wait=True, cancel_futures=True)
+        return False
+
+
+def _main_pass(in_path, out_path, trajectory, chunk_size, lines, n, scale, progress, cancel, options,
+               pipeline=True):
     from .correction import correct_intensity
 
     totals = {"n_clipped": 0, "n_no_normal": 0}
@@ -352,7 +422,7 @@ def _main_pass(in_path, out_path, trajectory, chunk_size, lines, n, scale, progr
         return r
 
     def emit(w, c, window):
-        """Correct chunk ``c`` given the neighbouring chunks in ``window`` and write it."""
+        """Correct chunk ``c`` given the neighbouring chunks in ``window``; its output record."""
         check(cancel)
         t = c.require_time()
         if hasattr(trajectory, "check_covers"):
@@ -389,27 +459,27 @@ def _main_pass(in_path, out_path, trajectory, chunk_size, lines, n, scale, progr
             "range_m": rng.astype(np.float32),
             "radiometric_flags": flags,
         }
-        w.write(c, dims={"intensity": u16}, extra=extra)
-        tick(progress, 0.1 + 0.9 * w.n / n, "intensity")
+        return w.record(c, dims={"intensity": u16}, extra=extra)
 
     with open_chunks(in_path) as src:
         try:
-            with ChunkWriter(out_path, src, _EXTRA_DTYPES) as w:
+            with ChunkWriter(out_path, src, _EXTRA_DTYPES) as w, _Pipeline(w, pipeline) as pipe:
                 prev = cur = None
-                for c in src.chunks(chunk_size):
+                for c in pipe.read_ahead(src.chunks(chunk_size)):
                     ids = _source_ids(c)
                     for k, line in lines.items():
                         ij = _cells(c.xyz[:, :2] if k == -1 else c.xyz[ids == k, :2], line)
                         cells[(id(c), k)] = ij
                         _check_locality(line, ij)
                     if cur is not None:
-                        emit(w, cur, [x for x in (prev, cur, c) if x is not None])
+                        pipe.write(emit(w, cur, [x for x in (prev, cur, c) if x is not None]))
+                        tick(progress, 0.1 + 0.9 * pipe.n / n, "intensity")
                     if prev is not None:
                         for k in lines:
                             cells.pop((id(prev), k), None)
                     prev, cur = cur, c
                 if cur is not None:
-                    emit(w, cur, [x for x in (prev, cur) if x is not None])
+                    pipe.write(emit(w, cur, [x for x in (prev, cur) if x is not None]))
         except OffsetOverflow:     # coordinates are not changed here
             raise InputError(f"{in_path}: coordinates outside the header's range") from None
     return {"points": n, **info, **totals,
