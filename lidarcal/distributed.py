@@ -189,7 +189,11 @@ def run_files(client, func, pairs, trajectory, **kwargs) -> list:
     ``func(in_path, out_path, trajectory, **kwargs)`` (e.g.
     :func:`lidarcal.radiometry.streamed.correct_intensity_file`,
     :func:`lidarcal.streaming.apply_calibration_file`); the trajectory is scattered once.
-    Returns the functions' results in the order of ``pairs``."""
+    Returns the functions' results in the order of ``pairs``. ``client``: a
+    ``dask.distributed.Client`` or a spec for :func:`get_client` (``'local:2'``, ``'tcp://host:8786'``)."""
+    if isinstance(client, str):
+        with get_client(client) as c:
+            return run_files(c, func, pairs, trajectory, **kwargs)
     traj_f = client.scatter(trajectory, broadcast=True, hash=False)
     futs = [client.submit(_call_task, func, str(Path(a).resolve()), str(Path(b).resolve()), traj_f, kwargs,
                           pure=False) for a, b in pairs]

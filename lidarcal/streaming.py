@@ -57,16 +57,16 @@ class Product:
 
 
 # ------------------------------------------------------------------ the per-chunk kernels
-def _apply_kernel(chunk, trajectory, result=None, extra_dims=False, trajectory_errors=False, workers=2):
+def _apply_kernel(chunk, trajectory, result=None, extra_dims=False, trajectory_errors=False, workers=2,
+                  names=tuple(CORR_DTYPES)):
     from .calibration import apply_calibration
 
     xyz, corr = apply_calibration(chunk, trajectory, result, trajectory_errors=trajectory_errors,
                                   workers=workers)
     extra = None
     if extra_dims:
-        extra = {"corr_x": corr[:, 0].astype("f4"), "corr_y": corr[:, 1].astype("f4"),
-                 "corr_z": corr[:, 2].astype("f4")}
-    stats = {"corr_sum": corr.sum(axis=0)}
+        extra = {name: corr[:, j].astype("f4") for j, name in enumerate(names)}
+    stats = {"corr_sum": corr.sum(axis=0), "corr_absmax": float(np.abs(corr).max()) if len(corr) else 0.0}
     return xyz, None, extra, stats
 
 
@@ -98,11 +98,20 @@ def _tpu_kernel(chunk, trajectory, unc=None, dtype="float32"):
     return None, None, extra, {"std_z": std_z, "std_h": std_h}
 
 
-def apply_product(result, extra_dims=False, trajectory_errors=False, workers=2) -> Product:
-    """Habib Eq. 13 (:func:`lidarcal.calibration.apply_calibration`) as a streamed product."""
+def apply_product(result, extra_dims=False, trajectory_errors=False, workers=2,
+                  extra_names=tuple(CORR_DTYPES)) -> Product:
+    """Habib Eq. 13 (:func:`lidarcal.calibration.apply_calibration`) as a streamed product;
+    ``extra_names``: the names of the three float32 correction dimensions (default corr_x,
+    corr_y, corr_z, as ``lidarcal apply --extra-dims``; the QGIS plugin writes CalibDX, ...)."""
+    names = tuple(extra_names)
+    if len(names) != 3:
+        from .errors import InputError
+
+        raise InputError(f"extra_names: give three names (x, y, z), got {names!r}")
     return Product("apply", _apply_kernel, dict(result=result, extra_dims=extra_dims,
-                                                trajectory_errors=trajectory_errors, workers=workers),
-                   dict(CORR_DTYPES) if extra_dims else {})
+                                                trajectory_errors=trajectory_errors, workers=workers,
+                                                names=names),
+                   {name: "f4" for name in names} if extra_dims else {})
 
 
 def geometry_product(dt=0.5) -> Product:
@@ -179,23 +188,29 @@ def _map_file(in_path, out_path, product, trajectory, chunk_size, progress, canc
 # ------------------------------------------------------------------ engine entry points
 def apply_calibration_file(in_path, out_path, trajectory, result, extra_dims: bool = False,
                            trajectory_errors: bool = False, chunk_size: int = DEFAULT_CHUNK,
-                           workers: int = 2, progress=None, cancel=None, dask=None) -> dict:
+                           workers: int = 2, progress=None, cancel=None, dask=None,
+                           extra_names=tuple(CORR_DTYPES)) -> dict:
     """``lidarcal apply`` streamed: Habib Eq. 13 on every point of ``in_path``, written to
     ``out_path`` chunk by chunk (docs/scale.md); the same file as
     ``write_las(out, strip, xyz=apply_calibration(strip, ...)[0])`` of the whole strip.
 
-    Returns ``{"points", "mean_correction"}``. ``dask``: a ``dask.distributed.Client`` (one task
-    per chunk, the trajectory scattered once; :mod:`lidarcal.distributed`).
+    Returns ``{"points", "mean_correction", "max_correction"}`` (the largest absolute
+    component, m). ``dask``: a ``dask.distributed.Client`` or a spec (``'local:2'``,
+    ``'tcp://host:8786'``; :func:`lidarcal.distributed.get_client`): one task per chunk, the
+    trajectory scattered once (:mod:`lidarcal.distributed`). ``extra_names``: see :func:`apply_product`.
     """
-    prod = apply_product(result, extra_dims=extra_dims, trajectory_errors=trajectory_errors, workers=workers)
+    prod = apply_product(result, extra_dims=extra_dims, trajectory_errors=trajectory_errors, workers=workers,
+                         extra_names=extra_names)
     s = _run(in_path, out_path, prod, trajectory, chunk_size, progress, cancel, dask)
     total = np.sum(s["stats"].get("corr_sum", [np.zeros(3)]), axis=0)
-    return {"points": s["points"], "mean_correction": (total / max(s["points"], 1)).tolist()}
+    return {"points": s["points"], "mean_correction": (total / max(s["points"], 1)).tolist(),
+            "max_correction": float(max(s["stats"].get("corr_absmax", [0.0])))}
 
 
 def geometry_file(in_path, out_path, trajectory, dt: float = 0.5, chunk_size: int = DEFAULT_CHUNK,
                   progress=None, cancel=None, dask=None) -> dict:
-    """``lidarcal geometry`` streamed: x, z, k, beta, range as extra dimensions."""
+    """``lidarcal geometry`` streamed: x, z, k, beta, range as extra dimensions. ``dask``: a
+    client or a spec, as for :func:`apply_calibration_file`."""
     s = _run(in_path, out_path, geometry_product(dt), trajectory, chunk_size, progress, cancel, dask)
     st = s["stats"]
     return {"points": s["points"], "range_min": float(min(st["range_min"])),
@@ -207,6 +222,8 @@ def tpu_stream_file(in_path, out_path, trajectory_path, uncertainty_path, crs=No
                     dask=None) -> dict:
     """``lidarcal tpu`` streamed (without covariance sets): the summary of
     :func:`lidarcal.csm.tpu.tpu_file` from the same per-point sigmas.
+
+    ``dask``: a client or a spec, as for :func:`apply_calibration_file`.
 
     Decision: the median and 95th percentile of the summary need every point's std Z and
     horizontal std; these two float32 values (8 bytes a point) are the only per-point arrays
@@ -229,6 +246,14 @@ def tpu_stream_file(in_path, out_path, trajectory_path, uncertainty_path, crs=No
 
 
 def _run(in_path, out_path, prod, trajectory, chunk_size, progress, cancel, dask):
+    if isinstance(dask, str):          # a spec: 'local[:N]' or a scheduler address
+        if not dask.strip():
+            dask = None
+        else:
+            from .distributed import get_client
+
+            with get_client(dask) as client:
+                return _run(in_path, out_path, prod, trajectory, chunk_size, progress, cancel, client)
     if dask is not None:
         from .distributed import map_file_dask
 
@@ -245,7 +270,13 @@ def _file_task(in_path, out_path, product, trajectory, chunk_size):
 def map_files(client, pairs, product, trajectory, chunk_size: int = DEFAULT_CHUNK) -> list:
     """One Dask task per file: ``pairs`` of (input, output) paths streamed through ``product``
     on the workers (each writes its own output; paths must be visible to every worker). The
-    trajectory is scattered once. Returns the summaries in the order of ``pairs``."""
+    trajectory is scattered once. Returns the summaries in the order of ``pairs``. ``client``: a
+    ``dask.distributed.Client`` or a spec (:func:`lidarcal.distributed.get_client`)."""
+    if isinstance(client, str):
+        from .distributed import get_client
+
+        with get_client(client) as c:
+            return map_files(c, pairs, product, trajectory, chunk_size=chunk_size)
     traj_f = client.scatter(trajectory, broadcast=True, hash=False)
     prod_f = client.scatter(product, broadcast=True, hash=False)
     futs = [client.submit(_file_task, str(Path(a).resolve()), str(Path(b).resolve()), prod_f, traj_f,

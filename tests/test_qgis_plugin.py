@@ -649,6 +649,41 @@ def test_tpu_default_sigmas(plugin, small_mission, tmp_path):
     assert res["MEDIAN_STD_Z"] == pytest.approx(np.median(sz), rel=1e-3)
 
 
+def test_dask_scheduler_parameter_gives_the_local_files(plugin, small_mission, tmp_path):
+    """The advanced DASK parameter of apply, correct_intensity and tpu, through the Processing
+    registry: with the address of a running scheduler (a LocalCluster of 2 worker processes) the
+    files are those of the run without it, byte for byte, and so are the outputs' numbers."""
+    pytest.importorskip("distributed")
+    from distributed import LocalCluster
+
+    from lidarcal.biasmodel import PARAM_NAMES
+    from lidarcal.calibration import CalibrationResult
+    from qgis.core import QgsApplication
+    from qgis_plugin import compat
+    cal = CalibrationResult(delta=small_mission.delta, covariance=np.zeros((8, 8)),
+                            status={n: "estimated" for n in PARAM_NAMES})
+    cal.save(tmp_path / "true.json")
+    for alg in ("apply", "correct_intensity", "tpu"):
+        p = QgsApplication.processingRegistry().algorithmById("lidarcal:" + alg).parameterDefinition("DASK")
+        assert p is not None and p.flags() & compat.ADVANCED
+    strip = str(small_mission.strip_paths[1])
+    common = {"STRIPS": [strip], "TRAJECTORY": str(small_mission.sbet_path)}
+    jobs = {"apply": dict(common, CALIBRATION=str(tmp_path / "true.json"), WRITE_CORRECTION=True),
+            "correct_intensity": dict(common), "tpu": dict(common)}
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+        for alg, params in jobs.items():
+            local = run(alg, dict(params, OUTPUT=str(tmp_path / (alg + "_local"))))
+            dask = run(alg, dict(params, OUTPUT=str(tmp_path / (alg + "_dask")), DASK=cluster.scheduler_address))
+            (a,), (b,) = local["STRIPS_OUT"], dask["STRIPS_OUT"]
+            assert os.path.basename(a) == os.path.basename(b)
+            assert Path(a).read_bytes() == Path(b).read_bytes(), alg
+            for key in ("MAX_CORRECTION", "MEDIAN_STD_Z", "MEDIAN_STD_H"):
+                if key in local:
+                    assert dask[key] == pytest.approx(local[key], rel=1e-9), (alg, key)
+    with pytest.raises(Exception, match="--dask"):
+        run("apply", dict(jobs["apply"], OUTPUT=str(tmp_path / "bad"), DASK="nonsense"))
+
+
 # -- the workflow dialog, every step as a Processing task --------------------------------------
 @pytest.fixture(scope="module")
 def workflow(plugin, small_mission, tmp_path_factory):

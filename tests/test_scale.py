@@ -167,6 +167,26 @@ def test_dask_local_cluster_equals_local_run(setup, tmp_path):
     assert [o["points"] for o in out] == [strip.n, read_las(other).n]
 
 
+def test_dask_spec_from_python_and_the_plugin_dimension_names(setup, tmp_path):
+    """The engine functions take a spec as well as a client (``dask='local:2'`` starts and
+    closes a LocalCluster of 2 worker processes); with the QGIS plugin's names for the
+    correction dimensions the file is the whole-file one the plugin writes, and the largest
+    correction is the largest |A delta| (Habib Eq. 13)."""
+    pytest.importorskip("distributed")
+    from lidarcal.streaming import apply_calibration_file
+
+    _, src, strip, traj, res = setup
+    xyz, corr = apply_calibration(strip, traj, res)
+    names = ("CalibDX", "CalibDY", "CalibDZ")
+    write_las(tmp_path / "plugin.laz", strip, xyz=xyz,
+              extra_dims={n: corr[:, j].astype("float32") for j, n in enumerate(names)})
+    s = apply_calibration_file(src, tmp_path / "spec.laz", traj, res, extra_dims=True, chunk_size=9000,
+                               dask="local:2", extra_names=names)
+    assert (tmp_path / "spec.laz").read_bytes() == (tmp_path / "plugin.laz").read_bytes()
+    assert s["max_correction"] == float(np.abs(corr).max())
+    assert apply_calibration_file(src, tmp_path / "empty.laz", traj, res, dask="  ")["points"] == strip.n
+
+
 def test_dask_spec_parsing():
     from lidarcal.distributed import parse_spec
     from lidarcal.errors import InputError

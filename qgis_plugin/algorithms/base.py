@@ -11,6 +11,7 @@ from qgis.PyQt.QtCore import QCoreApplication
 from qgis.PyQt.QtGui import QIcon
 from qgis.core import (QgsProcessingAlgorithm, QgsProcessingContext, QgsProcessingException,
                        QgsProcessingParameterFile, QgsProcessingParameterMultipleLayers,
+                       QgsProcessingParameterString,
                        QgsProcessingUtils)
 
 from .. import compat
@@ -24,6 +25,25 @@ TRAJ_FILTER = ("Trajectories (*.out *.sbet *.sbt *.txt *.csv *.pos *.OUT *.SBET 
                "SBET binary (*.out *.sbet *.sbt);;Text trajectory (*.txt *.csv *.pos);;All files (*.*)")
 CONTROL_FILTER = "Control points (*.csv *.txt);;All files (*.*)"
 CALIB_FILTER = "Calibration result (*.json)"
+
+
+DASK = "DASK"
+
+
+def _use_real_python_for_workers():
+    """Worker processes of a LocalCluster are started with ``sys.executable``; inside QGIS that
+    is the QGIS binary, so point multiprocessing at the Python QGIS embeds (deps.find_python)."""
+    import multiprocessing
+    import sys
+
+    if os.path.basename(sys.executable).lower().startswith("python"):
+        return
+    try:
+        from .. import deps
+
+        multiprocessing.set_executable(deps.find_python())
+    except Exception:  # noqa: BLE001 - a remote scheduler needs no local workers
+        pass
 
 
 def tr(text):
@@ -131,6 +151,32 @@ class LidarcalAlgorithm(QgsProcessingAlgorithm):
                                        extension or "", optional=optional, fileFilter=file_filter)
         self.addParameter(p)
         return p
+
+    def add_dask(self):
+        """The optional advanced "Dask scheduler" parameter of the algorithms that process whole
+        files (apply, intensity, tpu): empty = this machine, ``local:N`` a LocalCluster of N
+        worker processes, ``tcp://host:8786`` a running scheduler (docs/scale.md Section 2)."""
+        p = QgsProcessingParameterString(DASK, tr("Dask scheduler (empty = this machine; local:N or "
+                                                  "tcp://host:port)"), defaultValue="", optional=True)
+        p.setFlags(p.flags() | compat.ADVANCED)
+        p.setHelp(tr("Run the strips through the lidarcal engine on a Dask cluster (pip install "
+                     "'lidarcal[dask]' in QGIS's Python): local:N starts N worker processes on this "
+                     "machine, tcp://host:port uses a running scheduler whose workers see the same "
+                     "paths. The files written are those of a local run."))
+        self.addParameter(p)
+
+    def dask_client(self, parameters, context, feedback=None):
+        """A context manager yielding the engine's Dask client for the DASK parameter, or None
+        when it is empty (lidarcal.distributed.get_client)."""
+        import contextlib
+
+        spec = (self.parameterAsString(parameters, DASK, context) or "").strip()
+        if not spec:
+            return contextlib.nullcontext(None)
+        if feedback is not None:
+            feedback.pushInfo(tr("Dask scheduler: %s") % spec)
+        _use_real_python_for_workers()
+        return bridge.engine("distributed").get_client(spec)
 
     def strips(self, parameters, context, name="STRIPS", required=True):
         """Checked list of LAS/LAZ paths from a multiple-file parameter."""

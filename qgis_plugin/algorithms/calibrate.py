@@ -170,6 +170,7 @@ class ApplyCalibration(LidarcalAlgorithm):
         self.addParameter(QgsProcessingParameterBoolean(
             "TRAJECTORY_ERRORS", tr("Also remove the GNSS/INS errors estimated for these strips (strip "
                                     "adjustment of the same flight)"), defaultValue=False))
+        self.add_dask()
         self.addParameter(QgsProcessingParameterFolderDestination("OUTPUT", tr("Output folder")))
         self.addOutput(QgsProcessingOutputMultipleLayers("STRIPS_OUT", tr("Calibrated strips")))
         self.addOutput(QgsProcessingOutputNumber("MAX_CORRECTION", tr("Largest correction (m)")))
@@ -187,25 +188,38 @@ class ApplyCalibration(LidarcalAlgorithm):
         with_traj = self.parameterAsBool(parameters, "TRAJECTORY_ERRORS", context)
         cancel = bridge.cancel_for(feedback)
         outs, biggest, traj, key = [], 0.0, None, None
-        for i, path in enumerate(paths):
-            cancel.check()
-            strip = las.read_las(path)
-            if traj is None or key != (str(strip.crs), strip.time_system):
-                key = (str(strip.crs), strip.time_system)
-                traj = traj_mod.read_trajectory(traj_path, crs=strip.crs, time_system=strip.time_system)
-            xyz, corr = cal.apply_calibration(strip, traj, result, trajectory_errors=with_traj)
-            stem = os.path.splitext(os.path.basename(path))[0]
-            ext = os.path.splitext(path)[1].lower() or ".laz"
-            dst = os.path.join(out_dir, stem + "_calibrated" + ext)
-            if os.path.abspath(dst) == os.path.abspath(path):
-                raise QgsProcessingException(tr("the output %s would overwrite its input; choose another "
-                                                "output folder") % dst)
-            dims = ({"CalibDX": corr[:, 0].astype("float32"), "CalibDY": corr[:, 1].astype("float32"),
-                     "CalibDZ": corr[:, 2].astype("float32")} if extra else None)
-            self.write_output(dst, las.write_las, strip, xyz=xyz, extra_dims=dims)
-            big = float(np.abs(corr).max()) if len(corr) else 0.0
-            biggest = max(biggest, big)
-            outs.append(dst)
-            feedback.setProgress(100.0 * (i + 1) / len(paths))
-            feedback.pushInfo(tr("%s: %d points, largest correction %.3f m") % (stem, strip.n, big))
+        with self.dask_client(parameters, context, feedback) as client:
+            for i, path in enumerate(paths):
+                cancel.check()
+                stem = os.path.splitext(os.path.basename(path))[0]
+                ext = os.path.splitext(path)[1].lower() or ".laz"
+                dst = os.path.join(out_dir, stem + "_calibrated" + ext)
+                if os.path.abspath(dst) == os.path.abspath(path):
+                    raise QgsProcessingException(tr("the output %s would overwrite its input; choose another "
+                                                    "output folder") % dst)
+                if client is not None:      # the streamed engine, one Dask task per chunk
+                    with bridge.engine("io.chunked").open_chunks(path) as src:
+                        k = (str(src.crs), src.time_system)
+                        if traj is None or key != k:
+                            key = k
+                            traj = traj_mod.read_trajectory(traj_path, crs=src.crs, time_system=src.time_system)
+                    got = {}
+                    self.write_output(dst, lambda p: got.update(bridge.engine("streaming").apply_calibration_file(
+                        path, p, traj, result, extra_dims=extra, trajectory_errors=with_traj, dask=client,
+                        extra_names=("CalibDX", "CalibDY", "CalibDZ"), cancel=cancel)))
+                    n, big = got["points"], got["max_correction"]
+                else:
+                    strip = las.read_las(path)
+                    if traj is None or key != (str(strip.crs), strip.time_system):
+                        key = (str(strip.crs), strip.time_system)
+                        traj = traj_mod.read_trajectory(traj_path, crs=strip.crs, time_system=strip.time_system)
+                    xyz, corr = cal.apply_calibration(strip, traj, result, trajectory_errors=with_traj)
+                    dims = ({"CalibDX": corr[:, 0].astype("float32"), "CalibDY": corr[:, 1].astype("float32"),
+                             "CalibDZ": corr[:, 2].astype("float32")} if extra else None)
+                    self.write_output(dst, las.write_las, strip, xyz=xyz, extra_dims=dims)
+                    n, big = strip.n, (float(np.abs(corr).max()) if len(corr) else 0.0)
+                biggest = max(biggest, big)
+                outs.append(dst)
+                feedback.setProgress(100.0 * (i + 1) / len(paths))
+                feedback.pushInfo(tr("%s: %d points, largest correction %.3f m") % (stem, n, big))
         return {"OUTPUT": out_dir, "STRIPS_OUT": outs, "MAX_CORRECTION": biggest}

@@ -49,11 +49,10 @@ class CorrectIntensity(LidarcalAlgorithm):
         self.addParameter(QgsProcessingParameterFileDestination("REPORT", tr("Correction report"),
                                                                 "HTML files (*.html)", optional=True,
                                                                 createByDefault=False))
+        self.add_dask()
         self.addOutput(QgsProcessingOutputMultipleLayers("STRIPS_OUT", tr("Corrected strips")))
 
     def compute(self, parameters, context, feedback):
-        las = bridge.engine("io.las")
-        radiometry = bridge.engine("radiometry")
         paths = self.strips(parameters, context)
         traj_path = self.existing_file(parameters, "TRAJECTORY", context, "trajectory")
         out_dir = self.out_dir(self.parameterAsString(parameters, "OUTPUT", context))
@@ -64,6 +63,57 @@ class CorrectIntensity(LidarcalAlgorithm):
                 continue
             options[kw] = v
         cancel = bridge.cancel_for(feedback)
+        with self.dask_client(parameters, context, feedback) as client:
+            if client is not None:
+                outs, rows = self.compute_dask(client, paths, traj_path, out_dir, options, feedback)
+            else:
+                outs, rows = self.compute_local(paths, traj_path, out_dir, options, feedback, cancel)
+        result = {"OUTPUT": out_dir, "STRIPS_OUT": outs}
+        report_path = self.parameterAsFileOutput(parameters, "REPORT", context)
+        if report_path:
+            rep = bridge.engine("report").Report("Intensity correction")
+            rep.table(rows, ["strip", "points", "R_ref (m)", "extinction (1/km)", "clipped", "no normal"],
+                      caption="Per-strip correction (Habib Eq. 35-36)")
+            self.write_output(report_path, rep.save)
+            result["REPORT"] = report_path
+        return result
+
+    def compute_dask(self, client, paths, traj_path, out_dir, options, feedback):
+        """One Dask task per file (lidarcal.distributed.run_files of the streamed correction, per
+        flight line as ``lidarcal intensity``); the trajectory is read once per CRS and time system."""
+        chunked = bridge.engine("io.chunked")
+        streamed = bridge.engine("radiometry.streamed")
+        dist = bridge.engine("distributed")
+        groups = {}
+        for path in paths:
+            with chunked.open_chunks(path) as src:
+                key = (str(src.crs), src.time_system)
+                groups.setdefault(key, (src.crs, src.time_system, []))[2].append(path)
+        done = {}
+        for crs, time_system, group in groups.values():
+            traj = bridge.engine("trajectory").read_trajectory(traj_path, crs=crs, time_system=time_system)
+            pairs = [(p, os.path.join(out_dir, os.path.splitext(os.path.basename(p))[0] + "_icorr.laz"))
+                     for p in group]
+
+            def run(_folder, group=group, pairs=pairs, traj=traj):   # each worker writes its file atomically
+                got = dist.run_files(client, streamed.correct_intensity_file, pairs, traj, **options)
+                done.update({p: (b, s) for p, (_a, b), s in zip(group, pairs, got)})
+
+            self.write_output(out_dir, run)
+        outs, rows = [], []
+        for path in paths:
+            dst, s = done[path]
+            stem = os.path.splitext(os.path.basename(path))[0]
+            outs.append(dst)
+            rows.append([stem, s["points"], s["reference_range"], s["extinction"] * 1000.0, s["n_clipped"],
+                         s["n_no_normal"]])
+            feedback.pushInfo(tr("%s: R_ref %.1f m, %d clipped, %d without normal") %
+                              (stem, s["reference_range"], s["n_clipped"], s["n_no_normal"]))
+        return outs, rows
+
+    def compute_local(self, paths, traj_path, out_dir, options, feedback, cancel):
+        las = bridge.engine("io.las")
+        radiometry = bridge.engine("radiometry")
         outs, rows, traj, traj_key = [], [], None, None
         for i, path in enumerate(paths):
             cancel.check()
@@ -83,12 +133,4 @@ class CorrectIntensity(LidarcalAlgorithm):
                          s["n_no_normal"]])
             feedback.pushInfo(tr("%s: R_ref %.1f m, %d clipped, %d without normal") %
                               (stem, s["reference_range_m"], s["n_clipped"], s["n_no_normal"]))
-        result = {"OUTPUT": out_dir, "STRIPS_OUT": outs}
-        report_path = self.parameterAsFileOutput(parameters, "REPORT", context)
-        if report_path:
-            rep = bridge.engine("report").Report("Intensity correction")
-            rep.table(rows, ["strip", "points", "R_ref (m)", "extinction (1/km)", "clipped", "no normal"],
-                      caption="Per-strip correction (Habib Eq. 35-36)")
-            self.write_output(report_path, rep.save)
-            result["REPORT"] = report_path
-        return result
+        return outs, rows

@@ -54,6 +54,7 @@ class PropagatedUncertainty(LidarcalAlgorithm):
         for name, label, _keys, _f, default in SIGMAS:
             self.addParameter(QgsProcessingParameterNumber(name, tr(label), compat.DOUBLE,
                                                            default, minValue=0.0))
+        self.add_dask()
         self.addParameter(QgsProcessingParameterFolderDestination("OUTPUT", tr("Output folder")))
         self.addParameter(QgsProcessingParameterFileDestination("REPORT", tr("TPU report"), "HTML files (*.html)",
                                                                 optional=True, createByDefault=True))
@@ -86,25 +87,36 @@ class PropagatedUncertainty(LidarcalAlgorithm):
         cancel = bridge.cancel_for(feedback)
         outs, rows, z, h = [], [], [], []
         try:
-            for i, path in enumerate(paths):
-                cancel.check()
-                stem = os.path.splitext(os.path.basename(path))[0]
-                dst = os.path.join(out_dir, stem + "_tpu.laz")
-                got = {}
-                self.write_output(dst, lambda p: got.update(summary=tpu.tpu_file(
-                    path, p, traj, unc_path, cancel=cancel, **extra,
-                    progress=bridge.progress_for(feedback, i / len(paths), (i + 1) / len(paths)))))
-                summary = got["summary"]
-                outs.append(dst)
-                rows.append([stem, summary["points"], summary["median_std_h"], summary["median_std_z"],
-                             summary["p95_std_z"]])
-                z.append((summary["median_std_z"], summary["points"]))
-                h.append((summary["median_std_h"], summary["points"]))
-                feedback.pushInfo(tr("%s: median sigma_z %.3f m, sigma_h %.3f m") %
-                                  (stem, summary["median_std_z"], summary["median_std_h"]))
+            with self.dask_client(parameters, context, feedback) as client:
+                for i, path in enumerate(paths):
+                    cancel.check()
+                    stem = os.path.splitext(os.path.basename(path))[0]
+                    dst = os.path.join(out_dir, stem + "_tpu.laz")
+                    got = {}
+                    progress = bridge.progress_for(feedback, i / len(paths), (i + 1) / len(paths))
+                    if client is not None:    # the streamed engine (the same file), one Dask task per chunk
+                        self.write_output(dst, lambda p: got.update(summary=bridge.engine("streaming").tpu_stream_file(
+                            path, p, traj, unc_path, cancel=cancel, progress=progress, dask=client, **extra)))
+                    else:
+                        self.write_output(dst, lambda p: got.update(summary=tpu.tpu_file(
+                            path, p, traj, unc_path, cancel=cancel, progress=progress, **extra)))
+                    self._strip_done(got["summary"], stem, dst, outs, rows, z, h, feedback)
         finally:
             if tmp:
                 os.unlink(tmp)
+        return self._results(parameters, context, out_dir, outs, rows, z, h, tmp, unc_path, tpu)
+
+    @staticmethod
+    def _strip_done(summary, stem, dst, outs, rows, z, h, feedback):
+        outs.append(dst)
+        rows.append([stem, summary["points"], summary["median_std_h"], summary["median_std_z"],
+                     summary["p95_std_z"]])
+        z.append((summary["median_std_z"], summary["points"]))
+        h.append((summary["median_std_h"], summary["points"]))
+        feedback.pushInfo(tr("%s: median sigma_z %.3f m, sigma_h %.3f m") %
+                          (stem, summary["median_std_z"], summary["median_std_h"]))
+
+    def _results(self, parameters, context, out_dir, outs, rows, z, h, tmp, unc_path, tpu):
         wz = float(np.average([v for v, _ in z], weights=[max(n, 1) for _, n in z]))
         wh = float(np.average([v for v, _ in h], weights=[max(n, 1) for _, n in h]))
         result = {"OUTPUT": out_dir, "STRIPS_OUT": outs, "MEDIAN_STD_Z": wz, "MEDIAN_STD_H": wh}
