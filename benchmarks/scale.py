@@ -238,6 +238,7 @@ def measure(op: str, folder: Path, out: Path, chunk: int):
     # the work alone: the child reports its own time after the imports
     measure.info = child
     measure.cpu = ru.ru_utime + ru.ru_stime
+    measure.load = os.getloadavg()[0]      # the machine's 1-minute load at the end (it is shared)
     return child.get("seconds", dt), ru.ru_maxrss / 1024.0, None
 
 
@@ -303,14 +304,15 @@ def main(argv=None) -> int:
                 rd = base.get("read2" if op == "calibrate" else "read")
                 print(f"{size:5g} {op:16s} {sec:8.2f} {mb:8.0f} "
                       f"{(sec / rw) if rw else float('nan'):11.2f} {(sec / rd) if rd else float('nan'):7.2f} "
-                      f"{mb * 2**20 / n:6.0f} {cpu[op]:7.2f} {(cpu[op] / crw) if crw else float('nan'):8.2f}",
-                      flush=True)
+                      f"{mb * 2**20 / n:6.0f} {cpu[op]:7.2f} {(cpu[op] / crw) if crw else float('nan'):8.2f}"
+                      f" load {measure.load:4.1f}", flush=True)
                 extra = {k: v for k, v in getattr(measure, "info", {}).items() if k != "seconds"}
                 if extra:
                     print(f"{'':5s} {'':16s} {json.dumps(extra)}", flush=True)
                 results.append({"mpoints": size, "op": op, "seconds": sec, "peak_mb": mb,
                                 "x_readwrite": sec / rw if rw else None, "x_read": sec / rd if rd else None,
                                 "cpu_s": cpu[op], "cpu_x_readwrite": cpu[op] / crw if crw else None,
+                                "load": measure.load,
                                 **{k: v for k, v in getattr(measure, "info", {}).items() if k != "seconds"}})
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=2) + "\n")

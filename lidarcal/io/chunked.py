@@ -186,8 +186,11 @@ def output_record(header, chunk: Strip, xyz=None, dims: Optional[Dict[str, np.nd
             raise InputError(f"xyz has {xyz.shape[0]} points for {n}")
         scales = np.asarray(h.scales, float)
         offsets = np.asarray(h.offsets, float)
-        for j, name in enumerate("XYZ"):
-            r = np.round((xyz[:, j] - offsets[j]) / scales[j])
+        r = np.empty(n)
+        for j, name in enumerate("XYZ"):     # round((x - offset) / scale), in place
+            np.subtract(xyz[:, j], offsets[j], out=r)
+            r /= scales[j]
+            np.round(r, out=r)
             if r.min() < -_LIMIT or r.max() > _LIMIT:
                 raise OffsetOverflow(name)
             rec[name] = r.astype(np.int32)

@@ -73,11 +73,17 @@ class _Line:
     marks: list = field(default_factory=list)
 
     def add(self, xyz):
+        if xyz.shape[0] == 0:
+            return
         self.n += xyz.shape[0]
-        self.lo = np.minimum(self.lo, xyz[:, :2].min(axis=0))
-        self.hi = np.maximum(self.hi, xyz[:, :2].max(axis=0))
-        rows = xyz if self.total is None else np.vstack([self.total[None, :], xyz])
-        self.total = np.add.reduce(rows, axis=0)
+        cols = [xyz[:, j] for j in range(3)]     # column by column: the same numbers, faster
+        self.lo = np.minimum(self.lo, [cols[0].min(), cols[1].min()])
+        self.hi = np.maximum(self.hi, [cols[0].max(), cols[1].max()])
+        # np.add.reduce(rows, axis=0) adds the rows one after the other (numpy's order, that of
+        # xyz.mean(axis=0)); np.add.accumulate of each column is that same sequential sum
+        start = [] if self.total is None else self.total
+        self.total = np.array([np.add.accumulate(np.concatenate((start[j:j + 1], c)))[-1]
+                               for j, c in enumerate(cols)])
 
 
 def _source_ids(c):
