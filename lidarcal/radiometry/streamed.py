@@ -99,10 +99,10 @@ def _first_pass(path, chunk_size, normal_cell, points_per_cell=4.0):
         laspy.DecompressionSelection.POINT_SOURCE_ID
     lines: Dict[int, _Line] = {}
     whole = _Line()          # the file as one flight line (the usual case), sampled on the way
-    with open_chunks(path, decompression_selection=sel) as src:
+    with open_chunks(path, decompression_selection=sel) as src, _Pipeline(None) as pipe:
         n_file = src.n
         step = max(1, n_file // _SAMPLE)
-        for c in src.chunks(chunk_size):
+        for c in pipe.read_ahead(src.chunks(chunk_size)):     # the next chunk decompressed meanwhile
             ids = _source_ids(c)
             if normal_cell is None:
                 whole.sample.append(c.xyz[(-c.first) % step::step, :2])
