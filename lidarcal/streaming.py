@@ -66,7 +66,9 @@ def _apply_kernel(chunk, trajectory, result=None, extra_dims=False, trajectory_e
     extra = None
     if extra_dims:
         extra = {name: corr[:, j].astype("f4") for j, name in enumerate(names)}
-    stats = {"corr_sum": corr.sum(axis=0), "corr_absmax": float(np.abs(corr).max()) if len(corr) else 0.0}
+    # column by column (an axis-0 sum of an (N, 3) array runs row by row in numpy, slowly)
+    stats = {"corr_sum": np.array([corr[:, j].sum() for j in range(3)]),
+             "corr_absmax": float(max(corr.max(), -corr.min())) if len(corr) else 0.0}
     return xyz, None, extra, stats
 
 
@@ -154,7 +156,7 @@ def _map_file(in_path, out_path, product, trajectory, chunk_size, progress, canc
         with ChunkWriter(out_path, src, product.extra_dtypes, offsets=offsets) as w:
             def compute(c):
                 xyz, dims, extra, st = product(c, trajectory)
-                return w.record(c, xyz, dims, extra), st
+                return w.record(c, xyz, dims, extra, reuse=True), st     # c is not read again
 
             it = src.chunks(chunk_size)
             if not pipeline:

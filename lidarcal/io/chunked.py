@@ -124,7 +124,12 @@ class ChunkSource:
 
 def chunk_strip(las, source: ChunkSource, first: int) -> Strip:
     """A :class:`Strip` of one chunk (coordinates as float64, GPS time, lazy dimensions)."""
-    xyz = np.column_stack([np.asarray(las.x, float), np.asarray(las.y, float), np.asarray(las.z, float)])
+    pts = las.points
+    raw = pts.array
+    xyz = np.empty((len(raw), 3))
+    for j, name in enumerate("XYZ"):      # laspy's (raw * scale) + offset, into one array
+        np.multiply(raw[name], pts.scales[j], out=xyz[:, j])
+        xyz[:, j] += pts.offsets[j]
     gps = np.asarray(las["gps_time"], dtype=np.float64) if "gps_time" in las.point_format.dimension_names else None
     s = Strip(xyz=xyz, gps_time=gps, dims=LazyDims(las), crs=source.crs, time_system=source.time_system,
               path=str(source.path), las=las, name=source.name)
@@ -166,16 +171,20 @@ def output_header(src_header, extra_dtypes: Optional[Dict[str, object]] = None, 
 
 
 def output_record(header, chunk: Strip, xyz=None, dims: Optional[Dict[str, np.ndarray]] = None,
-                  extra: Optional[Dict[str, np.ndarray]] = None):
+                  extra: Optional[Dict[str, np.ndarray]] = None, reuse: bool = False):
     """The output point record of ``chunk`` in ``header``'s point format, as
-    :func:`lidarcal.io.las.write_las` builds it; :class:`OffsetOverflow` when ``xyz`` does not fit."""
+    :func:`lidarcal.io.las.write_las` builds it; :class:`OffsetOverflow` when ``xyz`` does not fit.
+
+    ``reuse``: when the point formats agree, write into the chunk's own record instead of a copy
+    (for a caller that is done with the chunk's dimensions, e.g. :func:`lidarcal.streaming.map_file`)."""
     import laspy
 
     src = chunk.las.points
     n = len(src)
     h = header
     if src.point_format == h.point_format and np.all(src.offsets == h.offsets):
-        rec = laspy.ScaleAwarePointRecord(src.array.copy(), h.point_format, scales=h.scales, offsets=h.offsets)
+        rec = laspy.ScaleAwarePointRecord(src.array if reuse else src.array.copy(), h.point_format,
+                                          scales=h.scales, offsets=h.offsets)
     else:
         rec = laspy.ScaleAwarePointRecord.zeros(n, header=h)
         for name in src.array.dtype.names:
@@ -193,7 +202,7 @@ def output_record(header, chunk: Strip, xyz=None, dims: Optional[Dict[str, np.nd
             np.round(r, out=r)
             if r.min() < -_LIMIT or r.max() > _LIMIT:
                 raise OffsetOverflow(name)
-            rec[name] = r.astype(np.int32)
+            np.copyto(rec.array[name], r, casting="unsafe")     # r.astype(np.int32): integral values
     elif not np.all(src.offsets == h.offsets):
         raise InputError("the output offset differs from the input's; give the coordinates (xyz)")
     pfid = h.point_format.id
@@ -266,9 +275,9 @@ class ChunkWriter:
         return self._ctx.__exit__(etype, exc, tb)
 
     def record(self, chunk: Strip, xyz=None, dims: Optional[Dict[str, np.ndarray]] = None,
-               extra: Optional[Dict[str, np.ndarray]] = None):
+               extra: Optional[Dict[str, np.ndarray]] = None, reuse: bool = False):
         """The output point record of ``chunk`` (:func:`output_record`)."""
-        return output_record(self.header, chunk, xyz, dims, extra)
+        return output_record(self.header, chunk, xyz, dims, extra, reuse=reuse)
 
     def write(self, chunk: Strip, xyz=None, dims=None, extra=None) -> None:
         """Append ``chunk`` with ``xyz`` / ``dims`` / ``extra`` replaced (see :meth:`record`)."""
