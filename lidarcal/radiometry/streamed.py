@@ -229,6 +229,29 @@ def _in_box(ij, lo, hi, first, count):
     return inside
 
 
+def _halo(window, c, k, cells):
+    """The points of flight line ``k`` of the chunks ``window`` (in file order) that can enter
+    the normals of chunk ``c``: all of ``c`` and those of its neighbours within the bounding box
+    of its cells plus one cell (both block-sum paths use no others), with their cells. Returns
+    ``(xyz, index of c's first point, cells)``; the neighbours are cut to the box before they
+    are stacked (a stack of three whole chunks cost more than the sums)."""
+    own = cells[(id(c), k)]
+    lo = np.array([own[:, 0].min(), own[:, 1].min()]) - 1
+    hi = np.array([own[:, 0].max(), own[:, 1].max()]) + 1
+    xyzs, ijs = [], []
+    for x in window:
+        xyz = x.xyz if k == -1 else x.xyz[_source_ids(x) == k]
+        ij = cells[(id(x), k)]
+        if x is not c:
+            keep = np.flatnonzero(_in_box(ij, lo, hi, 0, 0))
+            xyz, ij = np.take(xyz, keep, axis=0), np.take(ij, keep, axis=0)
+        xyzs.append(xyz)
+        ijs.append(ij)
+    at = next(i for i, x in enumerate(window) if x is c)
+    before = sum(a.shape[0] for a in xyzs[:at])
+    return np.concatenate(xyzs), before, np.concatenate(ijs)
+
+
 def _sparse_block_sums(xyz, ij, first, count, line):
     """:func:`_dense_block_sums` for a chunk spread over a large area: the cells within one
     cell of the chunk's cells, found by sorting."""
@@ -444,11 +467,7 @@ def _main_pass(in_path, out_path, trajectory, chunk_size, lines, n, scale, progr
         for k in keys:
             line = lines[k]
             sel = slice(None) if k == -1 else np.flatnonzero(ids == k)
-            parts = [x.xyz if k == -1 else x.xyz[_source_ids(x) == k] for x in window]
-            at = next(i for i, x in enumerate(window) if x is c)
-            before = sum(x.shape[0] for x in parts[:at])
-            xyz_win = np.vstack(parts)
-            ij_win = np.vstack([cells[(id(x), k)] for x in window])
+            xyz_win, before, ij_win = _halo(window, c, k, cells)
             part = c if k == -1 else c.subset(sel)
             r = correct(part, line, xyz_win, before, ij_win)
             corrected[sel], u16[sel], rng[sel], inc[sel], flags[sel] = (r.corrected, r.intensity_u16, r.range,
