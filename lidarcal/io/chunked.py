@@ -187,8 +187,12 @@ def output_record(header, chunk: Strip, xyz=None, dims: Optional[Dict[str, np.nd
                                           scales=h.scales, offsets=h.offsets)
     else:
         rec = laspy.ScaleAwarePointRecord.zeros(n, header=h)
-        for name in src.array.dtype.names:
-            rec.array[name] = src.array[name]
+        if _is_prefix(src.array.dtype, rec.array.dtype):    # extra bytes appended: copy the rows' bytes
+            rec.array.view(np.uint8).reshape(n, -1)[:, :src.array.dtype.itemsize] = \
+                src.array.view(np.uint8).reshape(n, -1)
+        else:
+            for name in src.array.dtype.names:
+                rec.array[name] = src.array[name]
     if xyz is not None:
         xyz = np.asarray(xyz, float).reshape(-1, 3)
         if xyz.shape[0] != n:
@@ -222,6 +226,17 @@ def output_record(header, chunk: Strip, xyz=None, dims: Optional[Dict[str, np.nd
             raise InputError(f"{key} has {len(arr)} values for {n} points")
         rec[key] = np.asarray(arr)
     return rec
+
+
+def _is_prefix(a: np.dtype, b: np.dtype) -> bool:
+    """Whether the record dtype ``a`` is the first bytes of ``b``: the same fields at the same
+    offsets, with no gap in ``a`` (so copying those bytes is copying field by field)."""
+    if a.names is None or b.names is None or a.itemsize > b.itemsize:
+        return False
+    fields_a = a.fields
+    if sum(fields_a[nm][0].itemsize for nm in a.names) != a.itemsize:
+        return False
+    return all(nm in b.fields and b.fields[nm][:2] == fields_a[nm][:2] for nm in a.names)
 
 
 class ChunkWriter:
