@@ -198,7 +198,8 @@ def test_fast_interpolation_is_bit_identical():
     from lidarcal.trajectory import _wrap
 
     a = np.r_[rng.uniform(-20, 20, 10_000), -np.pi, np.pi, 0.0, -0.0, np.nan, np.inf, 3 * np.pi]
-    assert np.array_equal(_wrap(a), (a + np.pi) % (2 * np.pi) - np.pi, equal_nan=True)
+    with np.errstate(invalid="ignore"):          # inf % 2 pi is NaN, with numpy's warning
+        assert np.array_equal(_wrap(a), (a + np.pi) % (2 * np.pi) - np.pi, equal_nan=True)
 
 
 def test_gap_check_only_looks_at_gaps_within_the_times():
