@@ -13,6 +13,7 @@ and the per-cell sums of the mean are accumulated point by point in file order
 from __future__ import annotations
 
 import logging
+from pathlib import Path
 from typing import Optional
 
 import numpy as np
@@ -160,7 +161,52 @@ def rasters_from_files(paths, *, dsm=None, intensity=None, ndsm=None, intensity_
 
 
 def dsm_files(paths, out, resolution: float = 1.0, window_size: int = 2, chunk_size: int = DEFAULT_CHUNK,
-              bounds: Optional[tuple] = None):
-    """The DSM of ``paths`` streamed (:func:`rasters_from_files`)."""
-    return rasters_from_files(paths, dsm=out, resolution=resolution, window_size=window_size, bounds=bounds,
-                              chunk_size=chunk_size)
+              bounds: Optional[tuple] = None, dask=None):
+    """The DSM of ``paths`` streamed (:func:`rasters_from_files`).
+
+    ``dask``: a ``dask.distributed.Client`` or a spec (:func:`lidarcal.distributed.get_client`):
+    one task per file for the bounds, then one per file for its cell counts and maxima on the
+    common grid, combined on the client. Counts are integers and maxima exact, so the DSM is the
+    local one bit for bit, whatever the order (the mean of an intensity raster would not be:
+    partial sums per file change the order of its sums, so it stays local). Returns
+    ``{"grid", "valid_cells"}`` then."""
+    if dask is None or (isinstance(dask, str) and not dask.strip()):
+        return rasters_from_files(paths, dsm=out, resolution=resolution, window_size=window_size, bounds=bounds,
+                                  chunk_size=chunk_size)
+    if isinstance(dask, str):
+        from .distributed import get_client
+
+        with get_client(dask) as client:
+            return dsm_files(paths, out, resolution, window_size, chunk_size, bounds, dask=client)
+    paths = [str(Path(p).resolve()) for p in paths]
+    client = dask
+    crs = None
+    if bounds is None:
+        parts = client.gather([client.submit(stream_bounds_xy, [p], chunk_size, pure=False) for p in paths])
+        lo = np.min([b[:2] for b, _ in parts], axis=0)
+        hi = np.max([b[2:] for b, _ in parts], axis=0)
+        bounds = (lo[0], lo[1], hi[0], hi[1])
+        crs = next((c for _, c in parts if c is not None), None)
+    else:
+        with open_chunks(paths[0]) as src:
+            crs = src.crs
+    grid = GridSpec.from_bounds(*bounds, resolution, crs)
+    acc = _Acc(grid, ("max",))
+    grid_f = client.scatter(grid, broadcast=True, hash=False)
+    for fut in [client.submit(_file_max_task, p, grid_f, chunk_size, pure=False) for p in paths]:
+        count, top = fut.result()        # in file order (the result does not depend on it)
+        acc.stats["count"] += count
+        np.maximum(acc.stats["max"], top, out=acc.stats["max"])
+    band = acc.band(grid, "max", window_size)
+    Raster(band, grid, "dsm").write(out, nodata=-9999.0)
+    return {"grid": grid, "valid_cells": int(np.isfinite(band).sum())}
+
+
+def _file_max_task(path, grid, chunk_size):
+    """Cell counts and maxima of the heights of one file on ``grid`` (a Dask task of :func:`dsm_files`)."""
+    acc = _Acc(grid, ("max",))
+    with open_chunks(path) as src:
+        for c in src.chunks(chunk_size):
+            bins = bin_points(c.xyz[:, 0], c.xyz[:, 1], grid)
+            acc.add(bins.flat, bins.select(c.xyz[:, 2]))
+    return acc.stats["count"], acc.stats["max"]

@@ -650,9 +650,10 @@ def test_tpu_default_sigmas(plugin, small_mission, tmp_path):
 
 
 def test_dask_scheduler_parameter_gives_the_local_files(plugin, small_mission, tmp_path):
-    """The advanced DASK parameter of apply, correct_intensity and tpu, through the Processing
-    registry: with the address of a running scheduler (a LocalCluster of 2 worker processes) the
-    files are those of the run without it, byte for byte, and so are the outputs' numbers."""
+    """The advanced DASK parameter of apply, correct_intensity, tpu and dsm, through the
+    Processing registry: with the address of a running scheduler (a LocalCluster of 2 worker
+    processes) the files are those of the run without it, byte for byte (the DSM: every cell),
+    and so are the outputs' numbers."""
     pytest.importorskip("distributed")
     from distributed import LocalCluster
 
@@ -663,9 +664,10 @@ def test_dask_scheduler_parameter_gives_the_local_files(plugin, small_mission, t
     cal = CalibrationResult(delta=small_mission.delta, covariance=np.zeros((8, 8)),
                             status={n: "estimated" for n in PARAM_NAMES})
     cal.save(tmp_path / "true.json")
-    for alg in ("apply", "correct_intensity", "tpu"):
+    for alg in ("apply", "correct_intensity", "tpu", "dsm"):
         p = QgsApplication.processingRegistry().algorithmById("lidarcal:" + alg).parameterDefinition("DASK")
         assert p is not None and p.flags() & compat.ADVANCED
+    assert QgsApplication.processingRegistry().algorithmById("lidarcal:intensity").parameterDefinition("DASK") is None
     strip = str(small_mission.strip_paths[1])
     common = {"STRIPS": [strip], "TRAJECTORY": str(small_mission.sbet_path)}
     jobs = {"apply": dict(common, CALIBRATION=str(tmp_path / "true.json"), WRITE_CORRECTION=True),
@@ -680,6 +682,15 @@ def test_dask_scheduler_parameter_gives_the_local_files(plugin, small_mission, t
             for key in ("MAX_CORRECTION", "MEDIAN_STD_Z", "MEDIAN_STD_H"):
                 if key in local:
                     assert dask[key] == pytest.approx(local[key], rel=1e-9), (alg, key)
+        from lidarcal.raster import read_geotiff
+        strips = [str(x) for x in small_mission.strip_paths[:2]]
+        dsm = {}
+        for name, extra in (("local", {}), ("dask", {"DASK": cluster.scheduler_address})):
+            dsm[name] = run("dsm", dict({"STRIPS": strips, "CELL": 2.0, "WINDOW": 2,
+                                         "OUTPUT": str(tmp_path / ("dsm_%s.tif" % name))}, **extra))
+        (a, ga), (b, gb) = read_geotiff(dsm["local"]["OUTPUT"]), read_geotiff(dsm["dask"]["OUTPUT"])
+        assert ga.same_grid(gb) and np.array_equal(a, b, equal_nan=True) and np.isfinite(a).mean() > 0.5
+        assert dsm["dask"]["VALID_CELLS"] == dsm["local"]["VALID_CELLS"] == int(np.isfinite(a).sum())
     with pytest.raises(Exception, match="--dask"):
         run("apply", dict(jobs["apply"], OUTPUT=str(tmp_path / "bad"), DASK="nonsense"))
 

@@ -33,6 +33,7 @@ class _RasterAlgorithm(LidarcalAlgorithm):
     GROUP = "Rasters and classification"
     GROUP_ID = "rasters"
     STYLE = ""
+    DASK_OK = False     # the DSM only: counts and maxima combine exactly across files (docs/scale.md)
 
     def initAlgorithm(self, config=None):
         self.add_strips()
@@ -54,6 +55,16 @@ class _RasterAlgorithm(LidarcalAlgorithm):
         cell = self.parameterAsDouble(parameters, "CELL", context)
         window = self.parameterAsInt(parameters, "WINDOW", context)
         out = self.parameterAsOutputLayer(parameters, "OUTPUT", context)
+        if self.DASK_OK:
+            with self.dask_client(parameters, context, feedback) as client:
+                if client is not None:     # one Dask task per file (lidarcal.raster_stream.dsm_files)
+                    got = {}
+                    self.write_output(out, lambda p: got.update(bridge.engine("raster_stream").dsm_files(
+                        paths, p, resolution=cell, window_size=window, dask=client)))
+                    g, valid = got["grid"], got["valid_cells"]
+                    feedback.pushInfo(tr("%s: %d x %d cells, %d with data") % (out, g.width, g.height, valid))
+                    self.load_on_completion(context, out, self.LAYER, "OUTPUT", self.STYLE)
+                    return {"OUTPUT": out, "VALID_CELLS": valid}
         feedback.pushInfo(tr("reading %d strips") % len(paths))
         strips = las.read_strips(paths, split_by_source=False)
         cancel = bridge.cancel_for(feedback)
@@ -79,6 +90,11 @@ class MakeDsm(_RasterAlgorithm):
             "writers.gdal 'max', binmode), small gaps filled by inverse-distance averaging within "
             "the gap-fill window. The grid starts at the minimum x, y of the points. Loaded with a "
             "terrain colour ramp.")
+
+    DASK_OK = True
+
+    def extra_parameters(self):
+        self.add_dask()
 
     def make(self, raster, strips, xyz, cell, window, crs, parameters, context, progress):
         return raster.make_dsm(xyz, cell, crs=crs, window_size=window, progress=progress)
