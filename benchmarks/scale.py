@@ -15,7 +15,11 @@ ratio to the laspy read+write of the same strip (``readwrite``: ``laspy.read`` t
 
 Operations: read (laspy read, coordinates and times), readwrite, apply_whole, apply
 (streamed), intensity_whole, intensity (streamed), raster_whole, raster (streamed),
-geometry, tpu (streamed), calibrate (the two lines, whole-file engine as today).
+geometry, tpu (streamed), calibrate (the two lines, whole-file engine as today); read6 and
+calibrate6: the 6-strip mission of the calibration (the ``bcit`` preset of the simulator at 0.35
+of its density, about 3.6 M points, simulated once into ``--dir``/mission6): ``read6`` is the laspy
+read of X, Y, Z and gps_time of its six strips, ``calibrate6`` the ``lidarcal calibrate`` command
+as a user runs it (``calibrate6_dask``: the same with ``--dask local:2``).
 """
 from __future__ import annotations
 
@@ -135,6 +139,22 @@ def make_calibration(path):
     CalibrationResult(delta=delta, covariance=np.eye(8) * 1e-8).save(path)
 
 
+MISSION6_DENSITY = 0.35   # of the bcit preset's densities: about 3.6 M points over the six strips
+
+
+def make_mission6(root: Path) -> Path:
+    """The 6-strip calibration mission (module docstring), simulated once and cached."""
+    folder = root / "mission6"
+    if not (folder / ".complete").exists():
+        from lidarcal.simulate import simulate
+        from lidarcal.simulate.presets import preset
+
+        strips = [dict(s, density=s["density"] * MISSION6_DENSITY) for s in preset("bcit")["strips"]]
+        simulate("bcit", folder, seed=1, overrides={"strips": strips})
+        (folder / ".complete").write_text("1")
+    return folder
+
+
 UNC = {"sensor_x": 0.02, "sensor_y": 0.02, "sensor_z": 0.03, "roll": 1e-5, "pitch": 1e-5, "yaw": 2e-5,
        "range": 0.02, "scan_angle": 1e-5, "beam_divergence": 2.5e-4}
 
@@ -215,6 +235,30 @@ def run_op(op: str, folder: Path, out: Path, chunk: int) -> dict:
         info.update(sigma0=float(res.sigma0), iterations=int(res.iterations),
                     tiles=int(sum(p["tiles"] for p in res.pairs)), pairs_used=int(sum(p["n_after"] for p in res.pairs)),
                     timings={k: v for k, v in res.timings.items() if isinstance(v, (int, float))})
+    elif op == "read6":
+        for p in sorted((folder.parent / "mission6").glob("strip*.laz")):
+            las = laspy.read(str(p))
+            _ = np.asarray(las.x), np.asarray(las.y), np.asarray(las.z), np.asarray(las.gps_time)
+    elif op in ("calibrate6", "calibrate6_dask"):
+        from lidarcal.calibration import CalibrationResult
+        from lidarcal.cli import main as cli_main
+
+        m6 = folder.parent / "mission6"
+        argv = ["calibrate", *[str(p) for p in sorted(m6.glob("strip*.laz"))], "--trajectory",
+                str(m6 / "trajectory_sbet.out"), "--out", str(out / "cal6.json"), "--no-progress"]
+        if op == "calibrate6_dask":
+            argv += ["--dask", "local:2"]
+        with open(os.devnull, "w") as devnull:
+            import contextlib
+
+            with contextlib.redirect_stdout(devnull):
+                rc = cli_main(argv)
+        if rc:
+            raise SystemExit(f"calibrate exited {rc}")
+        res = CalibrationResult.load(out / "cal6.json")
+        info.update(delta=[float(v) for v in res.delta], sigmas=[float(v) for v in res.sigmas],
+                    iterations=int(res.iterations), q=int(res.q),
+                    timings={k: v for k, v in (res.timings or {}).items()})
     elif op == "read2":
         for p in (line, folder / "line2.laz"):
             las = laspy.read(str(p))
@@ -282,6 +326,8 @@ def main(argv=None) -> int:
         folder = make_data(root / f"{size:g}M", n)
         if any(o in ("calibrate", "read2") for o in ops):
             make_line2(folder, n)
+        if any(o in ("read6", "calibrate6", "calibrate6_dask") for o in ops):
+            make_mission6(root)
         make_calibration(folder / "calibration.json")
         base = {}
         cpu = {}
@@ -300,7 +346,8 @@ def main(argv=None) -> int:
                 cpu[op] = max(measure.cpu - cpu0, 1e-9)
                 crw = cpu.get("readwrite")
                 rw = base.get("readwrite")
-                rd = base.get("read2" if op == "calibrate" else "read")
+                rd = base.get({"calibrate": "read2", "calibrate6": "read6",
+                               "calibrate6_dask": "read6"}.get(op, "read"))
                 print(f"{size:5g} {op:16s} {sec:8.2f} {mb:8.0f} "
                       f"{(sec / rw) if rw else float('nan'):11.2f} {(sec / rd) if rd else float('nan'):7.2f} "
                       f"{mb * 2**20 / n:6.0f} {cpu[op]:7.2f} {(cpu[op] / crw) if crw else float('nan'):8.2f}",
