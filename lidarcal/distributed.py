@@ -194,3 +194,70 @@ def run_files(client, func, pairs, trajectory, **kwargs) -> list:
     futs = [client.submit(_call_task, func, str(Path(a).resolve()), str(Path(b).resolve()), traj_f, kwargs,
                           pure=False) for a, b in pairs]
     return client.gather(futs)
+
+
+# ------------------------------------------------------------------ calibration tile tasks
+#: per worker process: the TIN caches of the tiles it holds, by (calibration token, task index)
+_TILE_CACHES: dict = {}
+
+
+def _tile_task(token, inp, delta, scale, iteration, opts, P, xfull):
+    """One calibration tile task on a worker (:func:`lidarcal.calibration.observations.tile_sums`);
+    its TIN and kd-tree stay in this worker process for the next iterations."""
+    from .calibration.observations import _TileCache, tile_sums
+
+    key = (token, inp.index)
+    cache = _TILE_CACHES.get(key)
+    if cache is None:
+        cache = _TILE_CACHES[key] = _TileCache()
+    return tile_sums(inp, cache, delta, scale, iteration, opts, P, xfull)
+
+
+def _drop_tile_caches(token):
+    for key in [k for k in _TILE_CACHES if k[0] == token]:
+        del _TILE_CACHES[key]
+
+
+class CalibrationTiles:
+    """The calibration's (pair, tile) tasks on a Dask cluster (docs/scale.md *Calibration on Dask*).
+
+    Once per calibration each task's input (:class:`lidarcal.calibration.observations.TileInput`:
+    its points of the two strips, their geometry and nuisance nodes) is scattered to one worker
+    and the options are broadcast; each iteration submits one task per tile with ``delta``, the
+    scale and the nuisance vector (kilobytes). Tasks run where their input lives, so a tile's TIN
+    built in the first iteration is reused by the next ones. :meth:`results` yields the tasks'
+    :class:`~lidarcal.calibration.observations.TileSums` in task-index order, which the caller
+    adds in the fixed tree of :mod:`lidarcal.calibration.reduce` (the local run's tree)."""
+
+    def __init__(self, client, inputs, opts, P):
+        import uuid
+
+        self.client = client
+        self.token = uuid.uuid4().hex
+        self.P = int(P)
+        self.inputs = client.scatter(list(inputs), hash=False)
+        self.opts = client.scatter(dict(opts), broadcast=True, hash=False)
+
+    def results(self, delta, scale, iteration, xfull, cancel=None):
+        delta = np.asarray(delta, float)
+        xfull = np.asarray(xfull, float)
+        futs = [self.client.submit(_tile_task, self.token, f, delta, float(scale), int(iteration), self.opts,
+                                   self.P, xfull, pure=False) for f in self.inputs]
+        try:
+            for k in range(len(futs)):
+                check(cancel)
+                out = futs[k].result()
+                futs[k] = None
+                yield k, out
+        finally:
+            for f in futs:
+                if f is not None:
+                    f.cancel()
+
+    def close(self) -> None:
+        try:
+            self.client.run(_drop_tile_caches, self.token)
+        except Exception as exc:   # a worker gone: its caches went with it
+            log.debug("dropping the tile caches: %s", exc)
+        self.inputs = None
+        self.opts = None

@@ -39,7 +39,7 @@ def _check_inputs(strips, trajectory, control):
 
 
 def calibrate(strips, trajectory, control=None, pairs="auto", params=None, progress=None,
-              cancel=None, **options) -> CalibrationResult:
+              cancel=None, dask=None, **options) -> CalibrationResult:
     """Estimate the 8 biases of Habib Eq. 8 from overlapping strips (and control).
 
     ``strips``: list of :class:`lidarcal.io.las.Strip` (one flight line each, with GPS time);
@@ -51,7 +51,16 @@ def calibrate(strips, trajectory, control=None, pairs="auto", params=None, progr
     Raises :class:`DegenerateError` (one strip, no overlap, nothing estimable),
     :class:`TimeSpanError` (trajectory does not cover the points or time systems differ),
     :class:`InputError` (bad options).
+
+    ``dask``: None (the tile tasks on a local thread pool), a ``dask.distributed.Client``, or a
+    spec ``'local[:N]'`` / ``'tcp://host:port'`` (:func:`lidarcal.distributed.get_client`): the
+    tile tasks on Dask, with the same result (docs/scale.md).
     """
+    if isinstance(dask, str):
+        from ..distributed import get_client
+
+        with get_client(dask) as client:
+            return calibrate(strips, trajectory, control, pairs, params, progress, cancel, dask=client, **options)
     t_start = time.perf_counter()
     opts = _options(options)
     forced = _select_params(params)
@@ -98,7 +107,7 @@ def calibrate(strips, trajectory, control=None, pairs="auto", params=None, progr
 
     ws = Workspace(data, pair_list, opts, P,
                    control_xyz=None if not has_vctrl else control.xyz[plan.ctrl_ok],
-                   ctrl_ok_ids=plan.ctrl_ok, near_local=near_local)
+                   ctrl_ok_ids=plan.ctrl_ok, near_local=near_local, dask=dask)
 
     # step 5: iterations (Habib steps 5-7)
     delta = np.zeros(M)
@@ -141,6 +150,7 @@ def calibrate(strips, trajectory, control=None, pairs="auto", params=None, progr
         if it >= 1 and rel.max() < opts["tol"]:
             converged = True
             break
+    ws.close()
     if not converged:
         warnings.append(f"not converged after {n_iter} iterations (last change {rel.max():.2g} sigma); "
                         "raise iterations or check the data")
@@ -155,7 +165,7 @@ def calibrate(strips, trajectory, control=None, pairs="auto", params=None, progr
         if opts["switch_to_plain"]:
             switched = _switch_to_plain(guard, opts, options, sums.ne, pair_list, delta, warnings, t_start,
                                         (strips, trajectory), dict(control=control, pairs=pairs, params=params,
-                                                                   progress=progress, cancel=cancel))
+                                                                   progress=progress, cancel=cancel, dask=dask))
             if switched is not None:
                 return switched
 

@@ -14,7 +14,7 @@ from scipy.spatial import cKDTree
 
 from ..adjustment import NormalEquations
 from ..robust import tukey_weights
-from ..biasmodel import PARAM_NAMES, design_blocks
+from ..biasmodel import PARAM_NAMES, correction, design_blocks
 from ..correspondence import TileSurface, point_to_patch
 
 from .nuisance import NUISANCE_NAMES  # noqa: F401  (order of the nuisance columns)
@@ -119,39 +119,127 @@ def _with_nuisances(g, blocks):
 
 
 
-def _pair_tile_task(sa: _StripData, sb: _StripData, ca, cb, tile, cache: _TileCache, group,
-                    delta, scale, iteration, opts, P, n_strips, ia_strip, ib_strip, xfull):
-    """One independent task: correspondences in one tile of one strip pair -> partial sums.
+@dataclass
+class TileInput:
+    """Everything one (pair, tile) task needs, fixed for the whole calibration (docs/scale.md
+    *Calibration*): the S1 points of the tile and the S2 points of the tile and its margin,
+    with their geometry (x, z, k, beta of Habib Eq. 8), times and nuisance nodes. Built from the
+    strips' used points (:meth:`from_strips`); a Dask run scatters it once to a worker."""
 
-    ``ca``, ``cb``: current corrections ``A delta`` of the used points of S1 and S2.
-    """
-    la = sa.local(tile.idx_a)
-    lb = sb.local(tile.idx_b)
-    surf = sb.xyz[lb]
+    index: int
+    group: str           # the strip pair's name
+    key: tuple           # the tile's key (seeds its TIN thinning)
+    xyz_a: np.ndarray
+    t_a: np.ndarray
+    geom_a: object
+    xyz_b: np.ndarray
+    geom_b: object
+    nodes_a: Optional[tuple] = None   # (node, node1, frac) of the S1 points, with nuisances
+    nodes_b: Optional[tuple] = None
+
+    @classmethod
+    def from_strips(cls, index, group, tile, sa: "_StripData", sb: "_StripData") -> "TileInput":
+        la = sa.local(tile.idx_a)
+        lb = sb.local(tile.idx_b)
+
+        def nodes(d, rows):
+            return None if d.node is None else (d.node[rows], d.node1[rows], d.frac[rows])
+
+        return cls(index, group, tuple(tile.key), sa.xyz[la], sa.t[la], sa.geom.subset(la), sb.xyz[lb],
+                   sb.geom.subset(lb), nodes(sa, la), nodes(sb, lb))
+
+
+@dataclass
+class TileSums:
+    """One tile task's result: its normal equations on the columns ``cols`` of the unknowns
+    (the 8 biases and the nuisance nodes its pairs touch), residuals, search counts, beta."""
+
+    cols: np.ndarray
+    ne: NormalEquations
+    resid: np.ndarray
+    stats: dict
+    beta: np.ndarray
+
+    def full(self, P: int) -> NormalEquations:
+        """The normal equations on all ``P`` unknowns (zeros outside ``cols``)."""
+        return expand(self.ne, self.cols, P)
+
+
+def expand(ne: NormalEquations, cols: np.ndarray, P: int) -> NormalEquations:
+    """``ne`` summed on the unknowns ``cols`` placed among all ``P`` unknowns: the same sums
+    as if the columns outside ``cols`` (all zero in these pairs) had been carried along."""
+    if cols.size == P:
+        return ne
+    N = np.zeros((P, P))
+    N[np.ix_(cols, cols)] = ne.N
+    b = np.zeros(P)
+    b[cols] = ne.b
+    Nx = None
+    if ne.Nx is not None:
+        Nx = np.zeros((P, M))
+        Nx[cols] = ne.Nx
+    scores = {}
+    for key, v in ne.scores.items():
+        z = np.zeros(P)
+        z[cols] = v
+        scores[key] = z
+    return NormalEquations(N, b, ne.lpl, ne.q, ne.clusters, ne.groups, ne.R, scores, Nx)
+
+
+def _local_nuisances(g, gA, gB, normal, nodes_a, nodes_b, ia, ib):
+    """The design rows with the nuisance columns of the nodes these pairs touch only (dense):
+    the columns of :func:`_nuisance_block` (S1 with sign +1, S2 with -1), the same values.
+    Returns ``(G, cols)``: (n, 8 + 6 x nodes) and the global column of each."""
+    na = [nodes_a[0][ia], nodes_a[1][ia], nodes_a[2][ia]]
+    nb = [nodes_b[0][ib], nodes_b[1][ib], nodes_b[2][ib]]
+    touched = np.unique(np.concatenate([na[0], na[1], nb[0], nb[1]]))
+    n = g.shape[0]
+    G = np.zeros((n, M + 6 * touched.size))
+    G[:, :M] = g
+    r = np.arange(n)[:, None]
+    c = np.arange(6)
+    for (node, node1, f1), gs, sign in ((na, gA, 1.0), (nb, gB, -1.0)):
+        eff = np.column_stack([normal, gs[:, _NUI_COLS[0]], gs[:, _NUI_COLS[1]], gs[:, _NUI_COLS[2]]]) * sign
+        j0 = M + 6 * np.searchsorted(touched, node)
+        j1 = M + 6 * np.searchsorted(touched, node1)
+        G[r, j0[:, None] + c] += eff * (1.0 - f1)[:, None]
+        G[r, j1[:, None] + c] += eff * f1[:, None]
+    cols = np.concatenate([np.arange(M), (M + 6 * touched[:, None] + c).ravel()])
+    return G, cols
+
+
+def tile_sums(inp: TileInput, cache: _TileCache, delta, scale, iteration, opts, P, xfull) -> Optional[TileSums]:
+    """One independent task: correspondences in one tile of one strip pair -> partial sums
+    (Habib Eq. 11 along the patch normal; the weights of Eq. 30-33). The same on the local
+    thread pool and on a Dask worker; ``cache`` keeps the tile's TIN and kd-tree between
+    iterations. None when the tile's S2 points cannot be triangulated."""
+    ga, gb = inp.geom_a, inp.geom_b
+    surf = inp.xyz_b
     if cache.tin is None:
         # TIN on at most tin_points of S2 (about 4 per S1 point), plane fits on all of them
-        cap = max(int(opts["tin_points"]), 4 * la.size)
+        cap = max(int(opts["tin_points"]), 4 * inp.xyz_a.shape[0])
         tin_idx = None
-        if lb.size > cap:
-            r = np.random.default_rng(abs(hash(tile.key)) % (2 ** 32))
-            tin_idx = np.sort(r.choice(lb.size, cap, replace=False))
+        if surf.shape[0] > cap:
+            r = np.random.default_rng(abs(hash(inp.key)) % (2 ** 32))
+            tin_idx = np.sort(r.choice(surf.shape[0], cap, replace=False))
         cache.build(surf, tin_idx)
     if cache.tin is False:
         return None
-    field_b = _linear_field(surf, cb[lb]) if np.any(delta) else (lambda p: 0.0)
-    pa_b = sa.xyz[la]
-    search = pa_b - ca[la] + field_b(pa_b)   # S1 corrected, carried into S2's biased frame
+    moved = bool(np.any(delta))
+    field_b = _linear_field(surf, correction(gb, delta)) if moved else (lambda p: 0.0)
+    pa_b = inp.xyz_a
+    ca = correction(ga, delta) if moved else 0.0
+    search = pa_b - ca + field_b(pa_b)   # S1 corrected, carried into S2's biased frame
     cor = point_to_patch(search, surf[cache.tin_idx], tin=cache.tin, tree=cache.tree,
                          plane_surface=surf if opts["normal"] == "plane" else None, **_search_opts(opts))
-    ia = la[cor.idx_a]
-    ib = lb[cache.tin_idx[cor.idx_b]]
-    ga, gb = sa.geom, sb.geom
+    ia = cor.idx_a
+    ib = cache.tin_idx[cor.idx_b]
     AA = design_blocks(ga, ia)      # Habib Eq. 8, or the full attitude (calibration/attitude.py)
     AB = design_blocks(gb, ib)
     gA = np.einsum("nij,ni->nj", AA, cor.normal)
     gB = np.einsum("nij,ni->nj", AB, cor.normal)
-    g = gA - gB                                                     # Habib Eq. 11, along n
-    l = np.einsum("ni,ni->n", sa.xyz[ia] - cor.anchor, cor.normal)  # biased discrepancy along n
+    g = gA - gB                                                      # Habib Eq. 11, along n
+    l = np.einsum("ni,ni->n", pa_b[ia] - cor.anchor, cor.normal)     # biased discrepancy along n
     a_full = g.copy()
     if not opts["dr_from_strips"]:
         # The range bias is estimated from the control only, but its effect on the strip
@@ -160,20 +248,30 @@ def _pair_tile_task(sa: _StripData, sb: _StripData, ca, cb, tile, cache: _TileCa
         # dropped, which would leak it into dS (dS error ~ dr / 2|z|) and from there into dY, dw.
         l = l - g[:, 6] * delta[6]
         g[:, 6] = 0.0
+    cols = np.arange(M)
     if P > M:
-        g = _with_nuisances(g, [_nuisance_block(sa, ia, cor.normal, gA, 1.0, P - M),
-                                _nuisance_block(sb, ib, cor.normal, gB, -1.0, P - M)])
-    cluster = np.floor(sa.t[ia] / opts["cluster_seconds"]).astype(np.int64)
-    resid = l - g @ xfull                    # residual with biases and strip errors removed
+        g, cols = _local_nuisances(g, gA, gB, cor.normal, inp.nodes_a, inp.nodes_b, ia, ib)
+    cluster = np.floor(inp.t_a[ia] / opts["cluster_seconds"]).astype(np.int64)
+    resid = l - g @ np.asarray(xfull, float)[cols]   # residual with biases and strip errors removed
     w = np.full(l.size, 1.0 / scale ** 2)
     if opts["robust"] and iteration > 0 and resid.size:
         w *= tukey_weights(resid - np.median(resid), scale)
     a2 = ((AA - AB) ** 2).sum(axis=1)
     if not opts["dr_from_strips"]:
         a2[:, 6] = 0.0
-    ne = NormalEquations.from_pairs(g, l, w, cluster, group, a2=a2,
+    ne = NormalEquations.from_pairs(g, l, w, cluster, inp.group, a2=a2,
                                     resid=resid if P > M else None, a_full=a_full)
-    return ne, resid, cor.stats, ga.beta[ia]
+    return TileSums(cols, ne, resid, cor.stats, ga.beta[ia])
+
+
+def _pair_tile_task(sa: _StripData, sb: _StripData, ca, cb, tile, cache: _TileCache, group,
+                    delta, scale, iteration, opts, P, n_strips, ia_strip, ib_strip, xfull):
+    """:func:`tile_sums` of one tile given the two strips (``ca``, ``cb``, the corrections of
+    their used points, are recomputed per tile: the same values); returns ``(ne, resid,
+    stats, beta)`` or None."""
+    out = tile_sums(TileInput.from_strips(0, group, tile, sa, sb), cache, delta, scale, iteration, opts,
+                    P, xfull)
+    return None if out is None else (out.full(P), out.resid, out.stats, out.beta)
 
 
 def _control_task(si: int, sd: _StripData, cs, ctrl_xyz, near_local, delta, scale, opts, P, n_strips,

@@ -32,8 +32,9 @@ from ..progress import check, tick
 from ..trajectory import point_geometry
 from . import attitude
 from .nuisance import NUISANCE_NAMES
-from .observations import (_choose_tiles, _control_task, _eligible, _Pair, _pair_tile_task, _StripData,
-                           _TileCache)
+from .observations import (_choose_tiles, _control_task, _eligible, _Pair, _StripData, _TileCache, TileInput,
+                           tile_sums)
+from .reduce import TreeSum
 
 log = logging.getLogger(__name__)
 M = len(PARAM_NAMES)
@@ -213,8 +214,10 @@ class IterationSums:
 
 @dataclass
 class Workspace:
-    """What every iteration needs and keeps: strips reduced to the points used, the tile
-    and control caches (TINs built once), the number of unknowns ``P`` (8 + nuisances)."""
+    """What every iteration needs and keeps: strips reduced to the points used, the (pair,
+    tile) tasks and their caches (TINs built once), the control caches, the number of unknowns
+    ``P`` (8 + nuisances) and the engine of the tile tasks: ``dask`` None (a local thread pool
+    of ``workers`` threads) or a ``dask.distributed.Client`` (docs/scale.md)."""
 
     data: List[_StripData]
     pairs: List[_Pair]
@@ -225,55 +228,92 @@ class Workspace:
     near_local: list = field(default_factory=list)
     caches: dict = field(default_factory=dict)
     ctrl_caches: list = field(default_factory=list)
+    dask: object = None
+    tasks: list = field(default_factory=list)
+    _remote: object = None
 
     def __post_init__(self):
+        self.tasks = [(p, j, t) for p in self.pairs for j, t in enumerate(p.tiles)]
         if not self.caches:
-            self.caches = {(p.name, j): _TileCache() for p in self.pairs for j in range(len(p.tiles))}
+            self.caches = {k: _TileCache() for k in range(len(self.tasks))}
         if not self.ctrl_caches:
             self.ctrl_caches = [_TileCache() for _ in self.data]
+
+    def tile_input(self, k: int) -> TileInput:
+        p, _, t = self.tasks[k]
+        return TileInput.from_strips(k, p.name, t, self.data[p.a], self.data[p.b])
+
+    def tile_results(self, delta, scale, it, xfull, cancel=None):
+        """``(k, TileSums or None)`` of every tile task, in task-index order."""
+        if self.dask is not None:
+            if self._remote is None:
+                from ..distributed import CalibrationTiles
+
+                self._remote = CalibrationTiles(self.dask, [self.tile_input(k) for k in range(len(self.tasks))],
+                                                self.opts, self.P)
+            yield from self._remote.results(delta, scale, it, xfull, cancel)
+            return
+
+        def task(k):
+            return tile_sums(self.tile_input(k), self.caches[k], delta, scale, it, self.opts, self.P, xfull)
+
+        ex = cf.ThreadPoolExecutor(max_workers=max(1, int(self.opts["workers"])))
+        futs = [ex.submit(task, k) for k in range(len(self.tasks))]
+        try:
+            for k in range(len(futs)):
+                check(cancel)
+                out = futs[k].result()
+                futs[k] = None
+                yield k, out
+        finally:
+            for f in futs:
+                if f is not None:
+                    f.cancel()
+            ex.shutdown(wait=True)
+
+    def close(self) -> None:
+        """Release the tile inputs and caches a Dask run left on the workers."""
+        if self._remote is not None:
+            self._remote.close()
+            self._remote = None
 
 
 def iteration_sums(ws: Workspace, it: int, n_iter: int, delta, scale, xfull, progress=None,
                    cancel=None) -> IterationSums:
     """One iteration's observations (Habib steps 5-6): S1 reconstructed with the current
     ``delta`` (Eq. 13), point-patch pairs of every (pair, tile) task (Eq. 11, on a thread
-    pool) and of the control (Eq. 12), with Tukey weights from the second iteration on.
+    pool or Dask) and of the control (Eq. 12), with Tukey weights from the second iteration on.
 
-    Deterministic: the tasks' partial sums are collected by task index and added in that
-    fixed order (not in completion order), so two runs give identical bytes."""
+    Deterministic: the tasks' partial sums are added in a fixed binary tree over the task
+    index (:mod:`lidarcal.calibration.reduce`), not in completion order, so two runs, local or
+    on Dask, give identical bytes."""
     opts = ws.opts
     n = len(ws.data)
     data = ws.data
-    corr = [correction(d.geom, delta) for d in data]  # A delta per used point (Habib Eq. 13)
-    tasks = [(p, j, t) for p in ws.pairs for j, t in enumerate(p.tiles)]
-    outs = [None] * len(tasks)
-    done = 0
-    with cf.ThreadPoolExecutor(max_workers=max(1, int(opts["workers"]))) as ex:
-        futs = {ex.submit(_pair_tile_task, data[p.a], data[p.b], corr[p.a], corr[p.b], t,
-                          ws.caches[(p.name, j)], p.name, delta, scale, it, opts, ws.P, n, p.a, p.b,
-                          xfull): k
-                for k, (p, j, t) in enumerate(tasks)}
-        for fut in cf.as_completed(futs):
-            check(cancel)
-            outs[futs[fut]] = fut.result()
-            done += 1
-            tick(progress, 0.05 + 0.95 * (it + done / max(len(tasks), 1)) / (n_iter + 1),
-                 f"iteration {it + 1}: tile {done}/{len(tasks)}")
-    ne_total = NormalEquations()
+    tasks = ws.tasks
+    acc = TreeSum()
     resid_all, betas = [], []
     pair_stats: Dict[str, dict] = {p.name: {} for p in ws.pairs}
-    for (p, _, _), out in zip(tasks, outs):      # fixed order: the sums do not depend on timing
+    done = 0
+    for k, out in ws.tile_results(delta, scale, it, xfull, cancel):
+        done += 1
+        tick(progress, 0.05 + 0.95 * (it + done / max(len(tasks), 1)) / (n_iter + 1),
+             f"iteration {it + 1}: tile {done}/{len(tasks)}")
         if out is None:
+            acc.push(None)
             continue
-        ne, resid, stats, beta = out
-        ne_total = ne_total + ne
-        resid_all.append(resid)
-        betas.append(beta)
-        ps = pair_stats[p.name]
-        for key, v in stats.items():
+        acc.push(out.full(ws.P))
+        resid_all.append(out.resid)
+        betas.append(out.beta)
+        ps = pair_stats[tasks[k][0].name]
+        for key, v in out.stats.items():
             ps[key] = ps.get(key, 0) + v
+    ne_total = acc.result()
+    if ne_total is None:
+        ne_total = NormalEquations()
     ctrl_info = None
     if ws.control_xyz is not None:
+        corr = [correction(d.geom, delta) for d in data]  # A delta per used point (Habib Eq. 13)
         parts = [_control_task(si, d, corr[si], ws.control_xyz, ws.near_local[si], delta, scale,
                                opts, ws.P, n, xfull, ws.ctrl_caches[si]) for si, d in enumerate(data)]
         parts = [q for q in parts if q is not None]

@@ -1,0 +1,63 @@
+"""The fixed-order tree reduction of the tile tasks' normal equations (docs/scale.md
+*Calibration on Dask*).
+
+Floating-point addition is not associative, so the sum of the partial normal equations
+(:class:`lidarcal.adjustment.NormalEquations`, Habib Eq. 25) depends on the order of the
+additions. Both engines (the local thread pool and Dask) add the tasks' results in the same
+binary tree over the task index: :class:`TreeSum` takes them one by one in index order and
+keeps at most log2(tasks) partial sums (a binary counter), :func:`tree_sum` does the same on a
+list level by level. The two give the same tree, hence the same bytes
+(``tests/test_calibration_dask.py``). ``None`` (a task without a result) is the neutral element.
+"""
+from __future__ import annotations
+
+from typing import Callable, List, Optional
+
+
+def _add(a, b):
+    if a is None:
+        return b
+    if b is None:
+        return a
+    return a + b
+
+
+class TreeSum:
+    """Streaming pairwise sum in task-index order (module docstring).
+
+    ``push(x)`` the results in index order; ``result()`` the total. Blocks of 2^k
+    consecutive results are added as soon as they are complete; at the end the remaining
+    blocks (largest first) are added from the right, as :func:`tree_sum` does."""
+
+    def __init__(self, add: Callable = _add):
+        self._add = add
+        self._stack: List[list] = []     # [size, value] blocks, largest first
+
+    def push(self, x) -> None:
+        self._stack.append([1, x])
+        while len(self._stack) >= 2 and self._stack[-1][0] == self._stack[-2][0]:
+            size, right = self._stack.pop()
+            left = self._stack.pop()[1]
+            self._stack.append([2 * size, self._add(left, right)])
+
+    def result(self) -> Optional[object]:
+        if not self._stack:
+            return None
+        acc = self._stack[-1][1]
+        for _, v in reversed(self._stack[:-1]):
+            acc = self._add(v, acc)
+        return acc
+
+
+def tree_sum(items, add: Callable = _add):
+    """The sum of ``items`` level by level: (0+1), (2+3), ... then pairs of those; an odd last
+    item is carried to the next level. The same tree as :class:`TreeSum`."""
+    level = list(items)
+    if not level:
+        return None
+    while len(level) > 1:
+        nxt = [add(level[i], level[i + 1]) for i in range(0, len(level) - 1, 2)]
+        if len(level) % 2:
+            nxt.append(level[-1])
+        level = nxt
+    return level[0]
