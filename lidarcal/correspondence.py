@@ -102,6 +102,27 @@ def triangulate(xy: np.ndarray) -> Delaunay:
     return tin
 
 
+class ShiftedTIN:
+    """:func:`triangulate` of ``xy - shift`` with ``shift`` the floor of the points' mean.
+
+    Decision: qhull takes about twice as long on map coordinates (5e6 m) as on the same points
+    near the origin (precision handling of the large offset); the subtraction of the nearby
+    whole-metre ``shift`` is exact in floating point for map coordinates (Sterbenz), so the
+    points, hence the Delaunay triangulation, are the same. ``find_simplex`` takes points in
+    the original frame; ``simplices`` and ``neighbors`` are the Delaunay's (what
+    :func:`point_to_patch` uses). ``transform`` is in the shifted frame."""
+
+    def __init__(self, xy):
+        xy = np.asarray(xy, float)[:, :2]
+        self.shift = np.floor(xy.mean(axis=0)) if xy.size else np.zeros(2)
+        self.delaunay = triangulate(xy - self.shift)
+        self.simplices = self.delaunay.simplices
+        self.neighbors = self.delaunay.neighbors
+
+    def find_simplex(self, xi):
+        return self.delaunay.find_simplex(np.asarray(xi, float)[..., :2] - self.shift)
+
+
 class TileSurface:
     """TIN and kd-tree of one tile's surface points, built once and reused by every iteration
     (the calibration's strip and control tiles, the ICPatch tiles of :mod:`lidarcal.quality`).
@@ -124,7 +145,7 @@ class TileSurface:
         if self.tin is None:
             self.tin_idx = np.arange(surf.shape[0]) if tin_idx is None else tin_idx
             try:
-                self.tin = triangulate(surf[self.tin_idx, :2])
+                self.tin = ShiftedTIN(surf[self.tin_idx, :2])
             except (QhullError, ValueError):
                 self.tin = False
             self.tree = cKDTree(surf)
@@ -140,9 +161,25 @@ class TileSurface:
         return self.tin is not None and self.tin is not False
 
 
+def _cross(a, b):
+    """``np.cross`` of (..., 3) arrays, the same arithmetic without its axis handling."""
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    out[..., 0] = a1 * b2 - a2 * b1
+    out[..., 1] = a2 * b0 - a0 * b2
+    out[..., 2] = a0 * b1 - a1 * b0
+    return out
+
+
+def _norm(x, keepdims=False):
+    """``np.linalg.norm(x, axis=-1)`` (the same sum of squares and square root)."""
+    return np.sqrt(np.add.reduce(x * x, axis=-1, keepdims=keepdims))
+
+
 def _triangle_normals(v0, v1, v2):
-    nrm = np.cross(v1 - v0, v2 - v0)
-    length = np.linalg.norm(nrm, axis=-1, keepdims=True)
+    nrm = _cross(v1 - v0, v2 - v0)
+    length = _norm(nrm, keepdims=True)
     length[length == 0] = np.inf
     nrm = nrm / length
     nrm *= np.where(nrm[..., 2:3] < 0, -1.0, 1.0)
@@ -197,8 +234,7 @@ def _best_triangle(tin, surface, p, simplex, max_edge):
     nrm = _triangle_normals(v0, v1, v2)
     dist = np.einsum("nci,nci->nc", p[:, None, :] - v0, nrm)
     proj = p[:, None, :] - dist[..., None] * nrm
-    edge = np.maximum.reduce([np.linalg.norm(v1 - v0, axis=-1), np.linalg.norm(v2 - v1, axis=-1),
-                              np.linalg.norm(v0 - v2, axis=-1)])
+    edge = np.maximum.reduce([_norm(v1 - v0), _norm(v2 - v1), _norm(v0 - v2)])
     ok = valid & _inside(proj, v0, v1, v2) & (edge <= max_edge) & np.isfinite(dist)
     score = np.where(ok, np.abs(dist), np.inf)
     best = np.argmin(score, axis=1)
@@ -261,7 +297,7 @@ def point_to_patch(points: np.ndarray, surface: np.ndarray, *, max_distance: flo
     p = p[good]
     tri_b, n_tri, d_tri, proj_b = tri_b[good], n_tri[good], d_tri[good], proj_b[good]
     # nearest vertex of the triangle = pseudo-conjugate point (Habib Fig. 2b)
-    vd = np.linalg.norm(surface[tri_b] - proj_b[:, None, :], axis=-1)
+    vd = _norm(surface[tri_b] - proj_b[:, None, :])
     idx_b = tri_b[np.arange(tri_b.shape[0]), np.argmin(vd, axis=1)]
     if normal == "triangle":
         anchor = surface[idx_b]

@@ -86,6 +86,8 @@ case("calibrate-gnss-neg", "range", *CALIB, "--out", "c.json", "--gnss-sigma", "
 case("calibrate-tau-zero", "range", *CALIB, "--out", "c.json", "--ins-tau", "0")
 case("calibrate-option-unknown", "range", *CALIB, "--out", "c.json", "--option", "bogus=1")
 case("calibrate-crs", "range", *CALIB, "--out", "c.json", "--crs", "EPSG:99999")
+case("calibrate-dask-spec", "range", *CALIB, "--out", "c.json", "--dask", "nonsense")
+case("calibrate-dask-workers", "range", *CALIB, "--out", "c.json", "--dask", "local:0")
 case("calibrate-out-traj", "out_is_input", *CALIB, "--out", "traj.out")
 case("calibrate-out-control", "out_is_input", *CALIB, "--control", "control.csv", "--out", "control.csv")
 case("calibrate-out-strip", "out_is_input", *CALIB, "--out", "s1.laz")

@@ -72,6 +72,10 @@ def register(sub) -> None:
     p.add_argument("--report", help="HTML report to write")
     p.add_argument("--option", action="append", metavar="KEY=VALUE",
                    help="engine option (see docs/calibration.md), repeatable, e.g. max_distance=1.0")
+    p.add_argument("--dask", default=None, metavar="local[:N]|tcp://HOST:PORT",
+                   help="run the (strip pair, tile) tasks on Dask: local[:N] starts a LocalCluster of N "
+                        "worker processes, tcp://host:port uses a running scheduler; the same result as "
+                        "without (docs/scale.md; pip install 'lidarcal[dask]')")
     g = p.add_argument_group("GNSS/INS error model (the honest sigmas; from the trajectory's processing "
                              "report; defaults: a post-processed POS AV 610 class solution)")
     g.add_argument("--gnss-sigma", metavar="H,V", help="GNSS position error, 1 sigma, horizontal and "
@@ -106,7 +110,7 @@ def run_calibrate(args) -> int:
     from ..calibration import calibrate
     from ..errors import InputError
     from ..io.control import read_control
-    from ..io.las import read_strips
+    from ..io.slim import read_strips_slim
     from ..options import calibration_options
 
     # before any work: files, options, numbers (docs/inputs-outputs.md)
@@ -117,7 +121,11 @@ def run_calibrate(args) -> int:
     options = _error_model(args)
     options.update(_option_pairs(args.option))
     options = calibration_options(options, prefix="--option ")
-    strips = read_strips(args.strips)
+    if args.dask:
+        from ..distributed import parse_spec
+
+        parse_spec(args.dask)
+    strips = read_strips_slim(args.strips)     # coordinates, times and the eligibility fields only
     check_times(strips)
     traj = load_trajectory_for(args, strips[0].crs)
     control = read_control(args.control) if args.control else None
@@ -129,8 +137,9 @@ def run_calibrate(args) -> int:
             raise InputError(f"none of the {n_drop} control points of {args.control} can be used (no finite "
                              "x, y, z or outside the strips); check the file and its CRS")
     prog = None if args.no_progress else progress_bar("calibrate")
-    res = calibrate(strips, traj, control=control, pairs=args.pairs, params=args.params,
-                    progress=prog, **options)
+    with dask_client(args) as client:
+        res = calibrate(strips, traj, control=control, pairs=args.pairs, params=args.params,
+                        progress=prog, dask=client, **options)
     res.inputs["files"] = [str(s) for s in args.strips]
     res.inputs["trajectory"] = str(args.trajectory)
     from ..trajectory_rebuild import read_rebuild_metadata, rebuild_note

@@ -1,0 +1,96 @@
+"""Calibration tile tasks on Dask and the fixed-order reduction (docs/scale.md *Calibration*).
+
+Known answers: the local calibration (the Dask run must equal it to 1e-9 relative), the
+whole-file reader (the slim reader must give the same arrays), a reference Delaunay of points
+near the origin (the shifted TIN must keep every point), and a symbolic sum (the streaming tree
+must add in the same tree as the level-by-level one).
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+
+def test_streaming_tree_is_the_level_tree():
+    from lidarcal.calibration.reduce import TreeSum, tree_sum
+
+    def add(a, b):
+        return f"({a}+{b})"
+
+    for n in range(1, 70):
+        items = [str(i) for i in range(n)]
+        t = TreeSum(add)
+        for x in items:
+            t.push(x)
+        assert t.result() == tree_sum(items, add), n
+    # floating point: the same tree gives the same bytes, None is neutral
+    r = np.random.default_rng(3)
+    vals = [r.normal(size=(4, 4)) * 10.0 ** r.integers(-8, 8) for _ in range(37)]
+    vals[5] = None
+    t = TreeSum()
+    for v in vals:
+        t.push(v)
+    assert np.array_equal(t.result(), tree_sum(vals, lambda a, b: b if a is None else a if b is None else a + b))
+    assert TreeSum().result() is None
+
+
+def test_shifted_tin_keeps_every_point():
+    """qhull at map coordinates (5e6 m) silently leaves points out of the TIN ("coplanar" after
+    the lift); the shifted TIN is the Delaunay of the same points near the origin."""
+    from scipy.spatial import Delaunay
+
+    from lidarcal.correspondence import ShiftedTIN
+
+    r = np.random.default_rng(0)
+    xy = r.random((3000, 2)) * 50.0 + np.array([501220.0, 5455250.0])
+    tin = ShiftedTIN(xy)
+    assert np.unique(tin.simplices).size == xy.shape[0]
+    ref = Delaunay(xy - xy.mean(axis=0))
+    assert {tuple(s) for s in np.sort(tin.simplices, 1)} == {tuple(s) for s in np.sort(ref.simplices, 1)}
+    q = xy[:500] + r.normal(0, 0.3, (500, 2))
+    s = tin.find_simplex(q)
+    inside = s >= 0
+    v = xy[tin.simplices[s[inside]]]
+    # every point found lies in its triangle (barycentric coordinates >= 0)
+    T = np.stack([v[:, 0] - v[:, 2], v[:, 1] - v[:, 2]], axis=2)
+    lam = np.linalg.solve(T, (q[inside] - v[:, 2])[..., None])[..., 0]
+    assert np.all(lam >= -1e-9) and np.all(lam.sum(axis=1) <= 1 + 1e-9)
+
+
+def test_slim_reader_matches_whole_file_reader(small_mission):
+    from lidarcal.io.las import read_strips
+    from lidarcal.io.slim import SLIM_DIMS, read_strips_slim
+
+    paths = small_mission.strip_paths[:2]
+    for a, b in zip(read_strips_slim(paths), read_strips(paths)):
+        assert a.name == b.name and a.time_system == b.time_system and a.crs == b.crs
+        assert np.array_equal(a.xyz, b.xyz) and np.array_equal(a.gps_time, b.gps_time)
+        assert a.las is None and set(a.dims) == set(SLIM_DIMS)
+        for k in SLIM_DIMS:
+            assert np.array_equal(a.dims[k], np.asarray(b.dims[k]))
+
+
+def test_dask_local_cluster_equals_local_calibration(small_mission):
+    pytest.importorskip("distributed")
+    from distributed import Client, LocalCluster
+
+    from lidarcal.calibration import calibrate
+    from lidarcal.io.slim import read_strips_slim
+
+    strips = read_strips_slim(small_mission.strip_paths)
+    traj = small_mission.trajectory()
+    opts = dict(iterations=3, max_tiles_per_pair=8, switch_to_plain=False)
+    local = calibrate(strips, traj, **opts)
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster, \
+            Client(cluster) as client:
+        remote = calibrate(strips, traj, dask=client, **opts)
+        from lidarcal.distributed import _TILE_CACHES
+
+        left = client.run(lambda: len(_TILE_CACHES))     # the caches were dropped at the end
+    assert remote.q == local.q > 0 and remote.iterations == local.iterations
+    scale = np.maximum(np.abs(local.delta), 1e-12)
+    assert np.all(np.abs(remote.delta - local.delta) <= 1e-9 * scale)
+    ok = local.sigmas > 0
+    assert ok.any()
+    np.testing.assert_allclose(remote.sigmas[ok], local.sigmas[ok], rtol=1e-9, atol=0)
+    assert all(v == 0 for v in left.values())
