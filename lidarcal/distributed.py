@@ -205,12 +205,14 @@ def _tile_task(token, inp, delta, scale, iteration, opts, P, xfull):
     """One calibration tile task on a worker (:func:`lidarcal.calibration.observations.tile_sums`);
     its TIN and kd-tree stay in this worker process for the next iterations."""
     from .calibration.observations import _TileCache, tile_sums
+    from .calibration.reduce import single_blas_thread
 
     key = (token, inp.index)
     cache = _TILE_CACHES.get(key)
     if cache is None:
         cache = _TILE_CACHES[key] = _TileCache()
-    return tile_sums(inp, cache, delta, scale, iteration, opts, P, xfull)
+    with single_blas_thread():        # as the local run (calibration/reduce.py)
+        return tile_sums(inp, cache, delta, scale, iteration, opts, P, xfull)
 
 
 def _drop_tile_caches(token):

@@ -61,3 +61,53 @@ def tree_sum(items, add: Callable = _add):
             nxt.append(level[-1])
         level = nxt
     return level[0]
+
+
+# ------------------------------------------------------------------ one BLAS thread per task
+_BLAS = []        # [(set_num_threads, get_num_threads)] of the loaded OpenBLAS, found once
+
+
+def _openblas():
+    if not _BLAS:
+        import ctypes
+
+        found = None
+        try:
+            with open("/proc/self/maps") as fh:
+                paths = {ln.split()[-1] for ln in fh if "openblas" in ln.lower() and ".so" in ln}
+            for p in sorted(paths):
+                lib = ctypes.CDLL(p)
+                if hasattr(lib, "openblas_set_num_threads") and hasattr(lib, "openblas_get_num_threads"):
+                    found = (lib.openblas_set_num_threads, lib.openblas_get_num_threads)
+                    break
+        except OSError:
+            found = None
+        _BLAS.append(found)
+    return _BLAS[0]
+
+
+class single_blas_thread:
+    """``with single_blas_thread():`` the tile tasks run with one OpenBLAS thread.
+
+    Decision: OpenBLAS splits a product over its threads and the split changes the rounding,
+    so the same task gave sums that differ in the last bits with 1 or 2 BLAS threads (and the
+    ill-conditioned biases, correlations about 0.95, then differ by 1e-9 relative). Dask
+    workers run with one BLAS thread (distributed's ``OPENBLAS_NUM_THREADS=1``); the local thread
+    pool does the same, so both engines compute each task identically (and the pool's threads
+    are the parallelism: BLAS threads on top would oversubscribe the cores). Without OpenBLAS
+    (another BLAS, or none found) this does nothing."""
+
+    def __enter__(self):
+        lib = _openblas()
+        self._old = None
+        if lib is not None:
+            self._old = int(lib[1]())
+            if self._old != 1:
+                lib[0](1)
+        return self
+
+    def __exit__(self, *exc):
+        lib = _openblas()
+        if lib is not None and self._old is not None and self._old != 1:
+            lib[0](self._old)
+        return False

@@ -34,7 +34,7 @@ from . import attitude
 from .nuisance import NUISANCE_NAMES
 from .observations import (_choose_tiles, _control_task, _eligible, _Pair, _StripData, _TileCache, TileInput,
                            tile_sums)
-from .reduce import TreeSum
+from .reduce import TreeSum, single_blas_thread
 
 log = logging.getLogger(__name__)
 M = len(PARAM_NAMES)
@@ -257,6 +257,7 @@ class Workspace:
         def task(k):
             return tile_sums(self.tile_input(k), self.caches[k], delta, scale, it, self.opts, self.P, xfull)
 
+        blas = single_blas_thread().__enter__()
         ex = cf.ThreadPoolExecutor(max_workers=max(1, int(self.opts["workers"])))
         futs = [ex.submit(task, k) for k in range(len(self.tasks))]
         try:
@@ -270,6 +271,7 @@ class Workspace:
                 if f is not None:
                     f.cancel()
             ex.shutdown(wait=True)
+            blas.__exit__(None, None, None)
 
     def close(self) -> None:
         """Release the tile inputs and caches a Dask run left on the workers."""
