@@ -103,24 +103,94 @@ def triangulate(xy: np.ndarray) -> Delaunay:
 
 
 class ShiftedTIN:
-    """:func:`triangulate` of ``xy - shift`` with ``shift`` the floor of the points' mean.
+    """A Delaunay TIN of ``xy`` (:func:`scipy.spatial.Delaunay`) that keeps only its points,
+    ``simplices`` and ``neighbors`` (what :func:`point_to_patch` uses), with its own point
+    location (:meth:`find_simplex`).
 
-    Decision: qhull takes about twice as long on map coordinates (5e6 m) as on the same points
-    near the origin (precision handling of the large offset); the subtraction of the nearby
-    whole-metre ``shift`` is exact in floating point for map coordinates (Sterbenz), so the
-    points, hence the Delaunay triangulation, are the same. ``find_simplex`` takes points in
-    the original frame; ``simplices`` and ``neighbors`` are the Delaunay's (what
-    :func:`point_to_patch` uses). ``transform`` is in the shifted frame."""
+    Decisions:
+
+    - qhull runs on ``xy - shift`` (``shift`` the floor of the mean). At map coordinates
+      (5e6 m) the lifted points of qhull lose precision and it silently leaves about a quarter
+      of the points out of the triangulation ("coplanar"), and it is twice as slow; the
+      subtraction of the nearby whole-metre ``shift`` is exact in floating point for map
+      coordinates (Sterbenz), so the TIN is the Delaunay triangulation of all the points.
+    - The Delaunay object is not kept: its hyperplane ``equations`` and barycentric
+      ``transform`` (80 bytes a triangle) made up most of the calibration's memory (a TIN per
+      tile, kept for all iterations). :meth:`find_simplex` walks instead (a visibility walk,
+      vectorised over the points: into the neighbour opposite the most negative barycentric
+      coordinate; it terminates on a Delaunay triangulation), from a triangle at a vertex of
+      the point's cell of a coarse grid; a point is in a triangle when its barycentric
+      coordinates are >= -1e-12 (scipy: 100 machine epsilons), and outside (-1) when the walk
+      leaves through the hull.
+    """
+
+    EPS = 100 * np.finfo(float).eps
 
     def __init__(self, xy):
+        from scipy import ndimage
+
         xy = np.asarray(xy, float)[:, :2]
         self.shift = np.floor(xy.mean(axis=0)) if xy.size else np.zeros(2)
-        self.delaunay = triangulate(xy - self.shift)
-        self.simplices = self.delaunay.simplices
-        self.neighbors = self.delaunay.neighbors
+        tin = Delaunay(xy - self.shift)
+        self.points = tin.points
+        self.simplices = tin.simplices
+        self.neighbors = tin.neighbors
+        del tin
+        # start triangles: a coarse grid of about two vertices a cell, every cell pointing to a
+        # triangle at a vertex in it (or in the nearest cell that has one)
+        lo = self.points.min(axis=0)
+        span = np.maximum(self.points.max(axis=0) - lo, 1e-9)
+        cell = max(float(np.sqrt(span[0] * span[1] * 2.0 / max(self.points.shape[0], 1))), 1e-9)
+        shape = np.maximum(np.ceil(span / cell).astype(int), 1)
+        vertex_tri = np.full(self.points.shape[0], -1, np.int64)
+        vertex_tri[self.simplices.ravel()] = np.repeat(np.arange(self.simplices.shape[0]), 3)
+        used = np.flatnonzero(vertex_tri >= 0)
+        ij = self._cells(self.points[used], lo, cell, shape)
+        grid = np.full(tuple(shape), -1, np.int64)
+        grid[ij[:, 0], ij[:, 1]] = vertex_tri[used]
+        empty = grid < 0
+        if empty.all():
+            grid[:] = 0
+        elif empty.any():
+            idx = ndimage.distance_transform_edt(empty, return_distances=False, return_indices=True)
+            grid = grid[idx[0], idx[1]]
+        self._lo, self._cell, self._shape, self._grid = lo, cell, shape, grid
 
-    def find_simplex(self, xi):
-        return self.delaunay.find_simplex(np.asarray(xi, float)[..., :2] - self.shift)
+    @staticmethod
+    def _cells(q, lo, cell, shape):
+        ij = np.floor((q - lo) / cell).astype(np.int64)
+        return np.clip(ij, 0, np.asarray(shape) - 1)
+
+    def _barycentric(self, tri, q):
+        P = self.points
+        p0, p1, p2 = P[tri[:, 0]], P[tri[:, 1]], P[tri[:, 2]]
+        a, b, d = p0 - p2, p1 - p2, q - p2
+        det = a[:, 0] * b[:, 1] - b[:, 0] * a[:, 1]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            c0 = (b[:, 1] * d[:, 0] - b[:, 0] * d[:, 1]) / det
+            c1 = (a[:, 0] * d[:, 1] - a[:, 1] * d[:, 0]) / det
+        return np.column_stack([c0, c1, 1.0 - c0 - c1])
+
+    def find_simplex(self, xi) -> np.ndarray:
+        """Index of the triangle holding each point (n, 2+) in the original frame, -1 outside."""
+        q = np.asarray(xi, float).reshape(-1, np.shape(xi)[-1])[:, :2] - self.shift
+        out = np.full(q.shape[0], -1, np.int64)
+        if self.simplices.shape[0] == 0 or q.shape[0] == 0:
+            return out
+        act = np.arange(q.shape[0])
+        cur = self._grid[tuple(self._cells(q, self._lo, self._cell, self._shape).T)]
+        for step in range(4 * self.simplices.shape[0] + 8):
+            c = self._barycentric(self.simplices[cur], q[act])
+            finite = np.all(np.isfinite(c), axis=1)
+            inside = finite & np.all(c >= -self.EPS, axis=1)
+            out[act[inside]] = cur[inside]
+            j = np.where(finite, np.argmin(np.where(np.isfinite(c), c, np.inf), axis=1), step % 3)
+            nxt = self.neighbors[cur, j]
+            go = ~inside & (nxt >= 0)
+            act, cur = act[go], nxt[go]
+            if act.size == 0:
+                break
+        return out
 
 
 class TileSurface:

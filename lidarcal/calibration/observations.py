@@ -6,7 +6,7 @@ Decisions: docs/calibration.md (*Decisions where the paper is silent*).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Optional
 
 import numpy as np
@@ -119,6 +119,29 @@ def _with_nuisances(g, blocks):
 
 
 
+_UNUSED = ("range", "firing")     # geometry the calibration does not use (Habib Eq. 8 needs x, z, k, beta)
+
+
+def slim_geometry(geom):
+    """``geom`` with what the calibration uses only: ``range`` and ``firing`` left empty, every
+    other field its own contiguous array (a ``z`` that is a column of the firing offsets
+    would keep all three columns alive). The design blocks and corrections are unchanged."""
+    kw = {f.name: getattr(geom, f.name) for f in fields(geom)}
+    for k, v in kw.items():
+        if v is not None:
+            kw[k] = np.zeros(0) if k in _UNUSED else np.ascontiguousarray(v)
+    return type(geom)(**kw)
+
+
+def geometry_rows(geom, rows):
+    """The geometry of the points ``rows`` (a slim one: :func:`slim_geometry`)."""
+    kw = {f.name: getattr(geom, f.name) for f in fields(geom)}
+    for k, v in kw.items():
+        if v is not None:
+            kw[k] = np.zeros(0) if k in _UNUSED else v[rows]
+    return type(geom)(**kw)
+
+
 @dataclass
 class TileInput:
     """Everything one (pair, tile) task needs, fixed for the whole calibration (docs/scale.md
@@ -145,8 +168,8 @@ class TileInput:
         def nodes(d, rows):
             return None if d.node is None else (d.node[rows], d.node1[rows], d.frac[rows])
 
-        return cls(index, group, tuple(tile.key), sa.xyz[la], sa.t[la], sa.geom.subset(la), sb.xyz[lb],
-                   sb.geom.subset(lb), nodes(sa, la), nodes(sb, lb))
+        return cls(index, group, tuple(tile.key), sa.xyz[la], sa.t[la], geometry_rows(sa.geom, la), sb.xyz[lb],
+                   geometry_rows(sb.geom, lb), nodes(sa, la), nodes(sb, lb))
 
 
 @dataclass

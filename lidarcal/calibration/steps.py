@@ -33,7 +33,7 @@ from ..trajectory import point_geometry
 from . import attitude
 from .nuisance import NUISANCE_NAMES
 from .observations import (_choose_tiles, _control_task, _eligible, _Pair, _StripData, _TileCache, TileInput,
-                           tile_sums)
+                           slim_geometry, tile_sums)
 from .reduce import TreeSum, single_blas_thread
 
 log = logging.getLogger(__name__)
@@ -144,7 +144,7 @@ def strip_geometry(strips, trajectory, control, plan: Plan, names, opts, cancel=
         else:
             geom = attitude.geometry(kind, s.xyz[:1], s.gps_time[:1], trajectory, dt=opts["dt"])
             u = np.zeros(1, np.int64)
-        data.append(_StripData(names[i], s.xyz[u], s.gps_time[u], geom, plan.headings[i], u))
+        data.append(_StripData(names[i], s.xyz[u], s.gps_time[u], slim_geometry(geom), plan.headings[i], u))
     near_local = [None if ctrl_near[i] is None else data[i].local(ctrl_near[i]) for i in range(n)]
     return data, near_local
 
