@@ -125,6 +125,7 @@ class ShiftedTIN:
     """
 
     EPS = 100 * np.finfo(float).eps
+    PER_CELL = 0.5   # vertices per cell of the start grid
 
     def __init__(self, xy):
         from scipy import ndimage
@@ -140,7 +141,7 @@ class ShiftedTIN:
         # triangle at a vertex in it (or in the nearest cell that has one)
         lo = self.points.min(axis=0)
         span = np.maximum(self.points.max(axis=0) - lo, 1e-9)
-        cell = max(float(np.sqrt(span[0] * span[1] * 2.0 / max(self.points.shape[0], 1))), 1e-9)
+        cell = max(float(np.sqrt(span[0] * span[1] * self.PER_CELL / max(self.points.shape[0], 1))), 1e-9)
         shape = np.maximum(np.ceil(span / cell).astype(int), 1)
         vertex_tri = np.full(self.points.shape[0], -1, np.int64)
         vertex_tri[self.simplices.ravel()] = np.repeat(np.arange(self.simplices.shape[0]), 3)
@@ -155,6 +156,12 @@ class ShiftedTIN:
             idx = ndimage.distance_transform_edt(empty, return_distances=False, return_indices=True)
             grid = grid[idx[0], idx[1]]
         self._lo, self._cell, self._shape, self._grid = lo, cell, shape, grid
+        # then the triangle holding each cell's centre, where there is one: a point then
+        # starts within half a cell of its triangle
+        ci, cj = np.meshgrid(np.arange(shape[0]), np.arange(shape[1]), indexing="ij")
+        centres = lo + (np.column_stack([ci.ravel(), cj.ravel()]) + 0.5) * cell
+        hold = self.find_simplex(centres + self.shift).reshape(grid.shape)
+        self._grid = np.where(hold >= 0, hold, grid).astype(np.int32)
 
     @staticmethod
     def _cells(q, lo, cell, shape):

@@ -34,27 +34,31 @@ def test_streaming_tree_is_the_level_tree():
     assert TreeSum().result() is None
 
 
-def test_shifted_tin_keeps_every_point():
+def test_shifted_tin_keeps_every_point_and_finds_scipys_triangles():
     """qhull at map coordinates (5e6 m) silently leaves points out of the TIN ("coplanar" after
-    the lift); the shifted TIN is the Delaunay of the same points near the origin."""
+    the lift); the shifted TIN is the Delaunay of the same points near the origin, and its walk
+    finds the triangle scipy's find_simplex finds (or, on an edge, one that holds the point too)."""
     from scipy.spatial import Delaunay
 
     from lidarcal.correspondence import ShiftedTIN
 
     r = np.random.default_rng(0)
-    xy = r.random((3000, 2)) * 50.0 + np.array([501220.0, 5455250.0])
-    tin = ShiftedTIN(xy)
-    assert np.unique(tin.simplices).size == xy.shape[0]
-    ref = Delaunay(xy - xy.mean(axis=0))
-    assert {tuple(s) for s in np.sort(tin.simplices, 1)} == {tuple(s) for s in np.sort(ref.simplices, 1)}
-    q = xy[:500] + r.normal(0, 0.3, (500, 2))
-    s = tin.find_simplex(q)
-    inside = s >= 0
-    v = xy[tin.simplices[s[inside]]]
-    # every point found lies in its triangle (barycentric coordinates >= 0)
-    T = np.stack([v[:, 0] - v[:, 2], v[:, 1] - v[:, 2]], axis=2)
-    lam = np.linalg.solve(T, (q[inside] - v[:, 2])[..., None])[..., 0]
-    assert np.all(lam >= -1e-9) and np.all(lam.sum(axis=1) <= 1 + 1e-9)
+    for grid in (False, True):      # random points, and a grid (cocircular ties, collinear hull)
+        xy = r.random((3000, 2)) * 50.0 + np.array([501220.0, 5455250.0])
+        if grid:
+            xy = np.unique(np.round(xy * 2.0) / 2.0, axis=0)
+        tin = ShiftedTIN(xy)
+        assert np.unique(tin.simplices).size == xy.shape[0]
+        ref = Delaunay(xy - tin.shift)
+        assert {tuple(s) for s in np.sort(tin.simplices, 1)} == {tuple(s) for s in np.sort(ref.simplices, 1)}
+        q = np.vstack([xy[:800] + r.normal(0, 0.3, (800, 2)), xy.min(axis=0) - 5.0 + r.random((100, 2)) * 60.0])
+        s = tin.find_simplex(q)
+        s_ref = ref.find_simplex(q - tin.shift)
+        assert np.array_equal(s >= 0, s_ref >= 0)
+        for k in np.flatnonzero(s != s_ref):      # only ties: both triangles hold the point
+            for t in (s[k], s_ref[k]):
+                assert np.all(tin._barycentric(tin.simplices[[t]], q[[k]] - tin.shift) >= -1e-9)
+        assert np.mean(s == s_ref) > 0.97
 
 
 def test_slim_reader_matches_whole_file_reader(small_mission):
