@@ -290,7 +290,8 @@ def main(argv=None) -> int:
     ap.add_argument("--sizes", default="1,4,16", help="millions of points, comma-separated (default 1,4,16)")
     ap.add_argument("--ops", default="read,readwrite,apply_whole,apply,intensity_whole,intensity,"
                                      "raster_whole,raster,geometry,tpu",
-                    help="operations (add calibrate, read2 for the calibration ratio)")
+                    help="operations (add calibrate, read2, or read6, calibrate6, calibrate6_dask for the "
+                         "calibration ratio on the 6-strip mission)")
     ap.add_argument("--chunk", type=int, default=500_000, help="points per chunk of the streamed runs")
     ap.add_argument("--whole-max", type=float, default=4.0,
                     help="run the whole-file operations (*_whole, calibrate) only up to this many million "
