@@ -178,14 +178,18 @@ class ShiftedTIN:
             c1 = (a[:, 0] * d[:, 1] - a[:, 1] * d[:, 0]) / det
         return np.column_stack([c0, c1, 1.0 - c0 - c1])
 
-    def find_simplex(self, xi) -> np.ndarray:
-        """Index of the triangle holding each point (n, 2+) in the original frame, -1 outside."""
+    def find_simplex(self, xi, start=None) -> np.ndarray:
+        """Index of the triangle holding each point (n, 2+) in the original frame, -1 outside.
+        ``start`` (n,): a triangle near each point to walk from (-1: the start grid's), e.g.
+        the one found for the same point in the previous iteration."""
         q = np.asarray(xi, float).reshape(-1, np.shape(xi)[-1])[:, :2] - self.shift
         out = np.full(q.shape[0], -1, np.int64)
         if self.simplices.shape[0] == 0 or q.shape[0] == 0:
             return out
         act = np.arange(q.shape[0])
-        cur = self._grid[tuple(self._cells(q, self._lo, self._cell, self._shape).T)]
+        cur = self._grid[tuple(self._cells(q, self._lo, self._cell, self._shape).T)].astype(np.int64)
+        if start is not None:
+            cur = np.where(start >= 0, start, cur)
         for step in range(4 * self.simplices.shape[0] + 8):
             c = self._barycentric(self.simplices[cur], q[act])
             finite = np.all(np.isfinite(c), axis=1)
@@ -214,6 +218,7 @@ class TileSurface:
         self.tree = None
         self.tin_idx = None
         self.tree2 = None   # optional 2D kd-tree (the calibration's control tiles)
+        self.hint = None    # optional: the triangles last found for the calibration's S1 points
         if surf is not None:
             self.build(surf, tin_idx)
 
@@ -324,7 +329,8 @@ def point_to_patch(points: np.ndarray, surface: np.ndarray, *, max_distance: flo
                    max_edge: float = 6.0, normal: str = "plane", k_plane: int = 8,
                    max_roughness: float = 0.2, tilt_snr: float = 3.0,
                    tin: Optional[Delaunay] = None, tree: Optional[cKDTree] = None,
-                   plane_surface: Optional[np.ndarray] = None) -> Correspondences:
+                   plane_surface: Optional[np.ndarray] = None,
+                   simplex_hint: Optional[np.ndarray] = None) -> Correspondences:
     """Habib Section 2.3.1 closest-patch correspondences of ``points`` (S1) on the TIN of ``surface`` (S2).
 
     Both arrays are (n, 3) in the same ground frame. Returns a :class:`Correspondences` with
@@ -332,7 +338,10 @@ def point_to_patch(points: np.ndarray, surface: np.ndarray, *, max_distance: flo
     (Delaunay of ``surface[:, :2]``) and ``tree`` (cKDTree of ``surface``) may be given to reuse
     them across iterations. ``plane_surface`` (with ``normal='plane'``): a denser point set
     of the same strip for the plane fits (``tree`` then indexes it), so the TIN may be built
-    on a thinned ``surface``.
+    on a thinned ``surface``. ``simplex_hint`` (n,) int64, with a :class:`ShiftedTIN`: the
+    triangles found for the same points by the previous call (-1 at first), where the point
+    location starts; updated in place (the calibration's iterations move the points by
+    millimetres).
     """
     if normal not in NORMAL_MODES:
         from .errors import InputError
@@ -349,7 +358,12 @@ def point_to_patch(points: np.ndarray, surface: np.ndarray, *, max_distance: flo
         except (QhullError, ValueError):  # collinear or too few points
             stats["no_surface"] = int(points.shape[0])
             return Correspondences.empty(stats)
-    simp0 = tin.find_simplex(points[:, :2])
+    if simplex_hint is not None and isinstance(tin, ShiftedTIN):
+        # the triangles found for the same points last time: the walk starts there
+        simp0 = tin.find_simplex(points[:, :2], start=simplex_hint)
+        simplex_hint[:] = simp0
+    else:
+        simp0 = tin.find_simplex(points[:, :2])
     outside = simp0 < 0
     stats["outside_tin"] = int(outside.sum())
     keep = np.flatnonzero(~outside)

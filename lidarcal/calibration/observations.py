@@ -253,8 +253,12 @@ def tile_sums(inp: TileInput, cache: _TileCache, delta, scale, iteration, opts, 
     pa_b = inp.xyz_a
     ca = correction(ga, delta) if moved else 0.0
     search = pa_b - ca + field_b(pa_b)   # S1 corrected, carried into S2's biased frame
+    hint = getattr(cache, "hint", None)
+    if hint is None or hint.shape[0] != search.shape[0]:
+        hint = cache.hint = np.full(search.shape[0], -1, np.int64)
     cor = point_to_patch(search, surf[cache.tin_idx], tin=cache.tin, tree=cache.tree,
-                         plane_surface=surf if opts["normal"] == "plane" else None, **_search_opts(opts))
+                         plane_surface=surf if opts["normal"] == "plane" else None, simplex_hint=hint,
+                         **_search_opts(opts))
     ia = cor.idx_a
     ib = cache.tin_idx[cor.idx_b]
     AA = design_blocks(ga, ia)      # Habib Eq. 8, or the full attitude (calibration/attitude.py)
