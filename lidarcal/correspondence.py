@@ -125,7 +125,7 @@ class ShiftedTIN:
     """
 
     EPS = 100 * np.finfo(float).eps
-    PER_CELL = 0.5   # vertices per cell of the start grid
+    PER_CELL = 2.0   # vertices per cell of the start grid
 
     def __init__(self, xy):
         from scipy import ndimage
