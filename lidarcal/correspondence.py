@@ -102,6 +102,108 @@ def triangulate(xy: np.ndarray) -> Delaunay:
     return tin
 
 
+class ShiftedTIN:
+    """A Delaunay TIN of ``xy`` (:func:`scipy.spatial.Delaunay`) that keeps only its points,
+    ``simplices`` and ``neighbors`` (what :func:`point_to_patch` uses), with its own point
+    location (:meth:`find_simplex`).
+
+    Decisions:
+
+    - qhull runs on ``xy - shift`` (``shift`` the floor of the mean). At map coordinates
+      (5e6 m) the lifted points of qhull lose precision and it silently leaves about a quarter
+      of the points out of the triangulation ("coplanar"), and it is twice as slow; the
+      subtraction of the nearby whole-metre ``shift`` is exact in floating point for map
+      coordinates (Sterbenz), so the TIN is the Delaunay triangulation of all the points.
+    - The Delaunay object is not kept: its hyperplane ``equations`` and barycentric
+      ``transform`` (80 bytes a triangle) made up most of the calibration's memory (a TIN per
+      tile, kept for all iterations). :meth:`find_simplex` walks instead (a visibility walk,
+      vectorised over the points: into the neighbour opposite the most negative barycentric
+      coordinate; it terminates on a Delaunay triangulation), from a triangle at a vertex of
+      the point's cell of a coarse grid; a point is in a triangle when its barycentric
+      coordinates are >= -1e-12 (scipy: 100 machine epsilons), and outside (-1) when the walk
+      leaves through the hull.
+    """
+
+    EPS = 100 * np.finfo(float).eps
+    PER_CELL = 2.0   # vertices per cell of the start grid
+
+    def __init__(self, xy):
+        from scipy import ndimage
+
+        xy = np.asarray(xy, float)[:, :2]
+        self.shift = np.floor(xy.mean(axis=0)) if xy.size else np.zeros(2)
+        tin = Delaunay(xy - self.shift)
+        self.points = tin.points
+        self.simplices = tin.simplices
+        self.neighbors = tin.neighbors
+        del tin
+        # start triangles: a coarse grid of about two vertices a cell, every cell pointing to a
+        # triangle at a vertex in it (or in the nearest cell that has one)
+        lo = self.points.min(axis=0)
+        span = np.maximum(self.points.max(axis=0) - lo, 1e-9)
+        cell = max(float(np.sqrt(span[0] * span[1] * self.PER_CELL / max(self.points.shape[0], 1))), 1e-9)
+        shape = np.maximum(np.ceil(span / cell).astype(int), 1)
+        vertex_tri = np.full(self.points.shape[0], -1, np.int64)
+        vertex_tri[self.simplices.ravel()] = np.repeat(np.arange(self.simplices.shape[0]), 3)
+        used = np.flatnonzero(vertex_tri >= 0)
+        ij = self._cells(self.points[used], lo, cell, shape)
+        grid = np.full(tuple(shape), -1, np.int64)
+        grid[ij[:, 0], ij[:, 1]] = vertex_tri[used]
+        empty = grid < 0
+        if empty.all():
+            grid[:] = 0
+        elif empty.any():
+            idx = ndimage.distance_transform_edt(empty, return_distances=False, return_indices=True)
+            grid = grid[idx[0], idx[1]]
+        self._lo, self._cell, self._shape, self._grid = lo, cell, shape, grid
+        # then the triangle holding each cell's centre, where there is one: a point then
+        # starts within half a cell of its triangle
+        ci, cj = np.meshgrid(np.arange(shape[0]), np.arange(shape[1]), indexing="ij")
+        centres = lo + (np.column_stack([ci.ravel(), cj.ravel()]) + 0.5) * cell
+        hold = self.find_simplex(centres + self.shift).reshape(grid.shape)
+        self._grid = np.where(hold >= 0, hold, grid).astype(np.int32)
+
+    @staticmethod
+    def _cells(q, lo, cell, shape):
+        ij = np.floor((q - lo) / cell).astype(np.int64)
+        return np.clip(ij, 0, np.asarray(shape) - 1)
+
+    def _barycentric(self, tri, q):
+        P = self.points
+        p0, p1, p2 = P[tri[:, 0]], P[tri[:, 1]], P[tri[:, 2]]
+        a, b, d = p0 - p2, p1 - p2, q - p2
+        det = a[:, 0] * b[:, 1] - b[:, 0] * a[:, 1]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            c0 = (b[:, 1] * d[:, 0] - b[:, 0] * d[:, 1]) / det
+            c1 = (a[:, 0] * d[:, 1] - a[:, 1] * d[:, 0]) / det
+        return np.column_stack([c0, c1, 1.0 - c0 - c1])
+
+    def find_simplex(self, xi, start=None) -> np.ndarray:
+        """Index of the triangle holding each point (n, 2+) in the original frame, -1 outside.
+        ``start`` (n,): a triangle near each point to walk from (-1: the start grid's), e.g.
+        the one found for the same point in the previous iteration."""
+        q = np.asarray(xi, float).reshape(-1, np.shape(xi)[-1])[:, :2] - self.shift
+        out = np.full(q.shape[0], -1, np.int64)
+        if self.simplices.shape[0] == 0 or q.shape[0] == 0:
+            return out
+        act = np.arange(q.shape[0])
+        cur = self._grid[tuple(self._cells(q, self._lo, self._cell, self._shape).T)].astype(np.int64)
+        if start is not None:
+            cur = np.where(start >= 0, start, cur)
+        for step in range(4 * self.simplices.shape[0] + 8):
+            c = self._barycentric(self.simplices[cur], q[act])
+            finite = np.all(np.isfinite(c), axis=1)
+            inside = finite & np.all(c >= -self.EPS, axis=1)
+            out[act[inside]] = cur[inside]
+            j = np.where(finite, np.argmin(np.where(np.isfinite(c), c, np.inf), axis=1), step % 3)
+            nxt = self.neighbors[cur, j]
+            go = ~inside & (nxt >= 0)
+            act, cur = act[go], nxt[go]
+            if act.size == 0:
+                break
+        return out
+
+
 class TileSurface:
     """TIN and kd-tree of one tile's surface points, built once and reused by every iteration
     (the calibration's strip and control tiles, the ICPatch tiles of :mod:`lidarcal.quality`).
@@ -116,6 +218,7 @@ class TileSurface:
         self.tree = None
         self.tin_idx = None
         self.tree2 = None   # optional 2D kd-tree (the calibration's control tiles)
+        self.hint = None    # optional: the triangles last found for the calibration's S1 points
         if surf is not None:
             self.build(surf, tin_idx)
 
@@ -124,7 +227,7 @@ class TileSurface:
         if self.tin is None:
             self.tin_idx = np.arange(surf.shape[0]) if tin_idx is None else tin_idx
             try:
-                self.tin = triangulate(surf[self.tin_idx, :2])
+                self.tin = ShiftedTIN(surf[self.tin_idx, :2])
             except (QhullError, ValueError):
                 self.tin = False
             self.tree = cKDTree(surf)
@@ -140,9 +243,25 @@ class TileSurface:
         return self.tin is not None and self.tin is not False
 
 
+def _cross(a, b):
+    """``np.cross`` of (..., 3) arrays, the same arithmetic without its axis handling."""
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    out[..., 0] = a1 * b2 - a2 * b1
+    out[..., 1] = a2 * b0 - a0 * b2
+    out[..., 2] = a0 * b1 - a1 * b0
+    return out
+
+
+def _norm(x, keepdims=False):
+    """``np.linalg.norm(x, axis=-1)`` (the same sum of squares and square root)."""
+    return np.sqrt(np.add.reduce(x * x, axis=-1, keepdims=keepdims))
+
+
 def _triangle_normals(v0, v1, v2):
-    nrm = np.cross(v1 - v0, v2 - v0)
-    length = np.linalg.norm(nrm, axis=-1, keepdims=True)
+    nrm = _cross(v1 - v0, v2 - v0)
+    length = _norm(nrm, keepdims=True)
     length[length == 0] = np.inf
     nrm = nrm / length
     nrm *= np.where(nrm[..., 2:3] < 0, -1.0, 1.0)
@@ -197,8 +316,7 @@ def _best_triangle(tin, surface, p, simplex, max_edge):
     nrm = _triangle_normals(v0, v1, v2)
     dist = np.einsum("nci,nci->nc", p[:, None, :] - v0, nrm)
     proj = p[:, None, :] - dist[..., None] * nrm
-    edge = np.maximum.reduce([np.linalg.norm(v1 - v0, axis=-1), np.linalg.norm(v2 - v1, axis=-1),
-                              np.linalg.norm(v0 - v2, axis=-1)])
+    edge = np.maximum.reduce([_norm(v1 - v0), _norm(v2 - v1), _norm(v0 - v2)])
     ok = valid & _inside(proj, v0, v1, v2) & (edge <= max_edge) & np.isfinite(dist)
     score = np.where(ok, np.abs(dist), np.inf)
     best = np.argmin(score, axis=1)
@@ -211,7 +329,8 @@ def point_to_patch(points: np.ndarray, surface: np.ndarray, *, max_distance: flo
                    max_edge: float = 6.0, normal: str = "plane", k_plane: int = 8,
                    max_roughness: float = 0.2, tilt_snr: float = 3.0,
                    tin: Optional[Delaunay] = None, tree: Optional[cKDTree] = None,
-                   plane_surface: Optional[np.ndarray] = None) -> Correspondences:
+                   plane_surface: Optional[np.ndarray] = None,
+                   simplex_hint: Optional[np.ndarray] = None) -> Correspondences:
     """Habib Section 2.3.1 closest-patch correspondences of ``points`` (S1) on the TIN of ``surface`` (S2).
 
     Both arrays are (n, 3) in the same ground frame. Returns a :class:`Correspondences` with
@@ -219,7 +338,10 @@ def point_to_patch(points: np.ndarray, surface: np.ndarray, *, max_distance: flo
     (Delaunay of ``surface[:, :2]``) and ``tree`` (cKDTree of ``surface``) may be given to reuse
     them across iterations. ``plane_surface`` (with ``normal='plane'``): a denser point set
     of the same strip for the plane fits (``tree`` then indexes it), so the TIN may be built
-    on a thinned ``surface``.
+    on a thinned ``surface``. ``simplex_hint`` (n,) int64, with a :class:`ShiftedTIN`: the
+    triangles found for the same points by the previous call (-1 at first), where the point
+    location starts; updated in place (the calibration's iterations move the points by
+    millimetres).
     """
     if normal not in NORMAL_MODES:
         from .errors import InputError
@@ -236,7 +358,12 @@ def point_to_patch(points: np.ndarray, surface: np.ndarray, *, max_distance: flo
         except (QhullError, ValueError):  # collinear or too few points
             stats["no_surface"] = int(points.shape[0])
             return Correspondences.empty(stats)
-    simp0 = tin.find_simplex(points[:, :2])
+    if simplex_hint is not None and isinstance(tin, ShiftedTIN):
+        # the triangles found for the same points last time: the walk starts there
+        simp0 = tin.find_simplex(points[:, :2], start=simplex_hint)
+        simplex_hint[:] = simp0
+    else:
+        simp0 = tin.find_simplex(points[:, :2])
     outside = simp0 < 0
     stats["outside_tin"] = int(outside.sum())
     keep = np.flatnonzero(~outside)
@@ -261,7 +388,7 @@ def point_to_patch(points: np.ndarray, surface: np.ndarray, *, max_distance: flo
     p = p[good]
     tri_b, n_tri, d_tri, proj_b = tri_b[good], n_tri[good], d_tri[good], proj_b[good]
     # nearest vertex of the triangle = pseudo-conjugate point (Habib Fig. 2b)
-    vd = np.linalg.norm(surface[tri_b] - proj_b[:, None, :], axis=-1)
+    vd = _norm(surface[tri_b] - proj_b[:, None, :])
     idx_b = tri_b[np.arange(tri_b.shape[0]), np.argmin(vd, axis=1)]
     if normal == "triangle":
         anchor = surface[idx_b]
