@@ -354,7 +354,7 @@ def point_to_patch(points: np.ndarray, surface: np.ndarray, *, max_distance: flo
         return Correspondences.empty(stats)
     if tin is None:
         try:
-            tin = triangulate(surface[:, :2])
+            tin = ShiftedTIN(surface[:, :2])
         except (QhullError, ValueError):  # collinear or too few points
             stats["no_surface"] = int(points.shape[0])
             return Correspondences.empty(stats)

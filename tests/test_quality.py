@@ -484,3 +484,25 @@ def test_a_calibration_result_is_applied_as_apply_does(small_mission, mission_wi
     b = assess_quality(strips, corrected=fixed, **kw)
     ta, tb = a.pairs[0]["after"], b.pairs[0]["after"]
     assert ta.rms_before == tb.rms_before and np.array_equal(ta.params, tb.params)
+
+
+def test_checkpoint_tin_uses_every_point_at_map_coordinates():
+    """Regression: qhull at map coordinates (5e6 m) left points out of the TIN, so check-point
+    heights depended on where the data lie. The TIN heights of a curved surface at map
+    coordinates equal those of the same points near the origin, and a check point on a vertex
+    gets that vertex's height."""
+    from lidarcal.quality.checkpoints import _tin_heights
+
+    rng = np.random.default_rng(3)
+    local = rng.uniform(0, 60, (3000, 2))
+    z = 100 + 3 * np.sin(local[:, 0] / 5) * np.cos(local[:, 1] / 7)
+    origin = np.array([500_000.0, 5_450_000.0])
+    q_local = rng.uniform(5, 55, (500, 2))
+    z_loc, _ = _tin_heights(np.column_stack([local, z]), np.column_stack([q_local, np.zeros(500)]), 10.0)
+    z_map, _ = _tin_heights(np.column_stack([local + origin, z]),
+                            np.column_stack([q_local + origin, np.zeros(500)]), 10.0)
+    assert np.isfinite(z_loc).all()
+    assert np.allclose(z_map, z_loc, atol=1e-6)
+    on_vertex = np.column_stack([local[:200] + origin, np.zeros(200)])
+    zv, _ = _tin_heights(np.column_stack([local + origin, z]), on_vertex, 10.0)
+    assert np.allclose(zv, z[:200], atol=1e-6)

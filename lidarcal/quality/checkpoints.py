@@ -21,11 +21,15 @@ def _tin_heights(xyz: np.ndarray, query: np.ndarray, max_edge: float):
     nrm = np.full((query.shape[0], 3), np.nan)
     if xyz.shape[0] < 3:
         return z, nrm
+    # qhull on coordinates shifted by a nearby whole metre (exact): at map coordinates it
+    # silently leaves points out of the triangulation (correspondence.ShiftedTIN)
+    shift = np.floor(xyz[:, :2].mean(axis=0))
+    q = query[:, :2] - shift
     try:
-        tin = triangulate(xyz[:, :2])
+        tin = triangulate(xyz[:, :2] - shift)
     except (QhullError, ValueError):
         return z, nrm
-    s = tin.find_simplex(query[:, :2])
+    s = tin.find_simplex(q)
     inside = s >= 0
     if not inside.any():
         return z, nrm
@@ -35,7 +39,7 @@ def _tin_heights(xyz: np.ndarray, query: np.ndarray, max_edge: float):
                               np.linalg.norm(v2[:, :2] - v1[:, :2], axis=1),
                               np.linalg.norm(v0[:, :2] - v2[:, :2], axis=1)])
     T = tin.transform[s[inside]]                      # barycentric transform (n, 3, 2)
-    bary = np.einsum("nij,nj->ni", T[:, :2, :], query[inside, :2] - T[:, 2, :])
+    bary = np.einsum("nij,nj->ni", T[:, :2, :], q[inside] - T[:, 2, :])
     w = np.column_stack([bary, 1.0 - bary.sum(axis=1)])
     zi = w[:, 0] * v0[:, 2] + w[:, 1] * v1[:, 2] + w[:, 2] * v2[:, 2]
     n = np.cross(v1 - v0, v2 - v0)
