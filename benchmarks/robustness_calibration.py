@@ -75,7 +75,8 @@ MATRIX = [
 ]
 
 VARIANTS = {"default": {}, "plain": {"nuisance": False}, "quasi": {"attitude_model": "quasi"},
-            "quasi_plain": {"attitude_model": "quasi", "nuisance": False}}
+            "quasi_plain": {"attitude_model": "quasi", "nuisance": False},
+            "oracle": {}}    # the row's true GNSS/INS error model as prior (oracle_options)
 
 
 def parse_only(text, n):
@@ -104,7 +105,26 @@ def rmse(a, b):
     return float(np.sqrt(np.mean(np.sum((a - b) ** 2, axis=1))))
 
 
-def run_row(work: Path, row: int, variants, workers: int):
+def oracle_options(row: int, node_seconds: float = 0.0) -> dict:
+    """The simulated (true) GNSS/INS error model of a row as calibration priors (the oracle
+    experiment of docs/calibration.md *The error model*); nodes at most tau/2 apart."""
+    from lidarcal.simulate.plans import span_settings
+
+    st = span_settings(**MATRIX[row - 1][2])
+    gt, it = float(st["gnss_tau_s"]), float(st["ins_tau_s"])
+    rp, _, hd = st["ins_sigma_deg"]
+    return {"position_sigma_m": tuple(st["gnss_sigma_m"]), "position_tau_s": gt,
+            "attitude_sigma_deg": (rp, rp, hd), "attitude_tau_s": it,
+            "nuisance_seconds": node_seconds or min(3.0, max(0.25, 0.5 * min(gt, it)))}
+
+
+def variant_options(var: str, row: int) -> dict:
+    if var == "oracle":
+        return {**oracle_options(row), "switch_to_plain": False, "error_model": "prior"}
+    return dict(VARIANTS[var])
+
+
+def run_row(work: Path, row: int, variants, workers: int, extra=None):
     from lidarcal.biasmodel import PARAM_NAMES
     from lidarcal.calibration import apply_calibration, calibrate
     from lidarcal.io.control import read_control
@@ -120,7 +140,8 @@ def run_row(work: Path, row: int, variants, workers: int):
     rows = []
     for var in variants:
         t1 = time.perf_counter()
-        res = calibrate(strips, traj, control=ctrl, workers=workers, **VARIANTS[var])
+        res = calibrate(strips, traj, control=ctrl, workers=workers,
+                        **{**variant_options(var, row), **(extra or {})})
         t_cal = time.perf_counter() - t1
         after, adj = [], []
         for s, t in zip(strips, truth):
@@ -188,6 +209,8 @@ def main(argv=None):
     ap.add_argument("--work", default="/tmp/lidarcal_robustness")
     ap.add_argument("--csv", default="")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--option", action="append", default=[],
+                    help="KEY=VALUE calibration option added to every variant (Python literal)")
     a = ap.parse_args(argv)
     if a.list:
         for i, (name, regime, kw) in enumerate(MATRIX, 1):
@@ -196,9 +219,17 @@ def main(argv=None):
     work = Path(a.work)
     work.mkdir(parents=True, exist_ok=True)
     variants = [v for v in a.variants.split(",") if v]
+    import ast
+    extra = {}
+    for kv in a.option:
+        k, _, v = kv.partition("=")
+        try:
+            extra[k.strip()] = ast.literal_eval(v)
+        except (ValueError, SyntaxError):
+            extra[k.strip()] = v
     rows = []
     for row in parse_only(a.only, len(MATRIX)):
-        rows.extend(run_row(work, row, variants, a.workers))
+        rows.extend(run_row(work, row, variants, a.workers, extra))
     summary(rows)
     if a.csv:
         keys = [k for k in rows[0] if k not in ("z", "err", "sigma")]

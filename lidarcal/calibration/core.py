@@ -14,6 +14,7 @@ from ..biasmodel import PARAM_NAMES
 from ..errors import DegenerateError, InputError
 from ..progress import check, tick
 from .attitude import choose_model
+from .error_model import estimate_error_model, node_spacing
 from .nuisance import error_model, estimated_error_model, nuisance_layout, nuisance_prior
 from .options import _options, _select_params
 from .result import CalibrationResult
@@ -81,10 +82,17 @@ def calibrate(strips, trajectory, control=None, pairs="auto", params=None, progr
     # step 3a: structural rules (Habib Section 2.2)
     rules, cands = structural_rules(pair_list, has_vctrl, forced)
 
-    # step 4: nuisance parameters, the trajectory errors as Gauss-Markov series
-    strip_nodes, n_node = nuisance_layout(data, opts["nuisance_seconds"])
+    # step 4: nuisance parameters, the trajectory errors as Gauss-Markov series; with
+    # error_model='estimate' first laid out finely for the estimation of their model (step 4b)
+    estimate = bool(opts["nuisance"]) and opts["error_model"] == "estimate"
+    spans = [float(np.ptp(d.t)) if d.t.size else 0.0 for d in data]
+    node_dt = opts["nuisance_seconds"]
+    if estimate:
+        node_dt = node_spacing([opts["error_model_seconds"] * 2.0] * 6, [1.0] * 6, spans, opts)
+    strip_nodes, n_node = nuisance_layout(data, node_dt)
     P = M + (6 * n_node if opts["nuisance"] else 0)
     prior = None
+    model_info = None
     if opts["nuisance"]:
         nui_sig, nui_tau = error_model(opts, has_vctrl)
         prior = nuisance_prior(strip_nodes, n_node, nui_sig, nui_tau)
@@ -124,6 +132,18 @@ def calibrate(strips, trajectory, control=None, pairs="auto", params=None, progr
             first_stats = sums.pair_stats
             est = choose_parameters(sums.ne, sums.betas, cands, rules, forced, opts)
             solved = est.solved
+        if estimate and it == min(int(opts["error_model_iteration"]), n_iter - 1):
+            # step 4b: the GNSS/INS error model from this iteration's normal equations (REML,
+            # error_model.py): after the first solution, with the robust weights on
+            nui_sig, nui_tau, model_info = estimate_error_model(sums.ne, solved, strip_nodes, nui_sig,
+                                                                nui_tau, opts)
+            ws, strip_nodes, n_node, xfull, sums = _relayout(ws, data, strip_nodes, spans, nui_sig, nui_tau,
+                                                             node_dt, opts, delta, xfull, sums, it, n_iter,
+                                                             scale, progress, cancel)
+            P = ws.P
+            model_info.update(node_seconds=float(max((st for _, _, st in strip_nodes), default=0.0)),
+                              nodes=int(n_node))
+            prior = nuisance_prior(strip_nodes, n_node, nui_sig, nui_tau)
         # Habib Eq. 25, 26, 28 with the nuisances and their prior
         sol = solve(sums.ne, solved, prior=prior, consider=consider, carried=carried)
         step = sol.delta - delta
@@ -152,6 +172,7 @@ def calibrate(strips, trajectory, control=None, pairs="auto", params=None, progr
     guard = {}
     if opts["nuisance"]:
         guard = _nuisance_diagnostics(sol, strip_nodes, nui_sig, nui_tau, sums.ne, solved, delta, opts, warnings)
+        _describe_model(guard["error_model"], model_info, error_model(opts, has_vctrl))
         if opts["switch_to_plain"]:
             switched = _switch_to_plain(guard, opts, options, sums.ne, pair_list, delta, warnings, t_start,
                                         (strips, trajectory), dict(control=control, pairs=pairs, params=params,
@@ -168,6 +189,30 @@ def calibrate(strips, trajectory, control=None, pairs="auto", params=None, progr
                         {"kind": model_kind, "reason": model_reason}, guard,
                         {"calibrate_s": time.perf_counter() - t_start, "pairs_and_tiles_s": t_pairs,
                          "geometry_s": t_geom, "iterations_s": t_iter})
+
+
+def _relayout(ws, data, strip_nodes, spans, sig, taus, node_dt, opts, delta, xfull, sums, it, n_iter,
+              scale, progress, cancel):
+    """The nuisance layout for the estimated error model (nodes at most tau/2 apart, bounded:
+    :func:`node_spacing`); when it differs from the estimation layout, the iteration's sums
+    are made again on it, the current nuisances interpolated to the new nodes."""
+    dt = node_spacing(taus, sig, spans, opts, floor_s=node_dt)
+    new_nodes, new_n = nuisance_layout(data, dt)
+    if [k for _, k, _ in new_nodes] == [k for _, k, _ in strip_nodes]:
+        nuisance_layout(data, node_dt)      # keep the layout of the sums (node indices)
+        return ws, strip_nodes, sum(k for _, k, _ in strip_nodes), xfull, sums
+    old = np.asarray(xfull[M:], float).reshape(-1, 6)
+    new = np.zeros((new_n, 6))
+    for (o0, k0, h0), (o1, k1, h1) in zip(strip_nodes, new_nodes):
+        t_old, t_new = np.arange(k0) * h0, np.arange(k1) * h1
+        for c in range(6):
+            new[o1:o1 + k1, c] = np.interp(t_new, t_old, old[o0:o0 + k0, c]) if k0 > 1 else old[o0, c]
+    P = M + 6 * new_n
+    ws = Workspace(data, ws.pairs, opts, P, control_xyz=ws.control_xyz, ctrl_ok_ids=ws.ctrl_ok_ids,
+                   near_local=ws.near_local, caches=ws.caches, ctrl_caches=ws.ctrl_caches)
+    xfull = np.concatenate([np.asarray(delta, float), new.ravel()])
+    sums = iteration_sums(ws, it, n_iter, delta, scale, xfull, progress, cancel)
+    return ws, new_nodes, new_n, xfull, sums
 
 
 def _nuisance_diagnostics(sol, strip_nodes, nui_sig, nui_tau, ne, solved, delta, opts, warnings) -> dict:
@@ -192,13 +237,32 @@ def _nuisance_diagnostics(sol, strip_nodes, nui_sig, nui_tau, ne, solved, delta,
     return guard
 
 
+def _describe_model(seen: dict, model_info, user) -> None:
+    """``estimability.error_model``: per component the model used (sigma, tau_s), the user's
+    prior (prior_sigma, prior_tau_s) and what the nuisances show; ``model``: how it was found."""
+    from .nuisance import NUISANCE_NAMES
+
+    for c, name in enumerate(NUISANCE_NAMES):
+        if name not in seen:
+            continue
+        v = seen[name]
+        unit = 1.0 if c < 3 else 180.0 * 3600.0 / np.pi
+        v["sigma"], v["tau_s"] = v.pop("prior_sigma"), v.pop("prior_tau_s")
+        v["prior_sigma"], v["prior_tau_s"] = float(user[0][c] * unit), float(user[1][c])
+    seen["model"] = model_info or {"used": "prior", "method": "the --gnss-*/--ins-* options as given"}
+
+
+def _components(seen: dict) -> dict:
+    return {k: v for k, v in seen.items() if k != "model"}
+
+
 def _switch_to_plain(guard, opts, options, ne, pair_list, delta, warnings, t_start, data_args, call_kw):
     """The guard, acting: where the nuisances both exceed their prior and move a bias far from
     the plain solution, the error model does not fit this flight (short-correlated GNSS/INS
     errors, docs/calibration.md *Robustness matrix*): calibrate again without nuisances and
     return that result, or None to keep the nuisance solution."""
     moved = [k for k, v in guard["plain_solution"].items() if abs(v["shift_sigma"]) > opts["switch_sigma"]]
-    vf = max((v["variance_factor"] for v in guard["error_model"].values()), default=0.0)
+    vf = max((v["variance_factor"] for v in _components(guard["error_model"]).values()), default=0.0)
     far = max((abs(v["shift_sigma"]) for v in guard["plain_solution"].values()), default=0.0)
     if not (moved and vf > opts["switch_variance_factor"]):
         return None

@@ -52,10 +52,16 @@ DEFAULTS = {
     "vertical_sigma_m": 0.03,    # without it: GNSS vertical error per strip, added to dr/dZ
     "consider_sigma": {"dZ": 0.01, "dr": 0.10},  # a-priori sigmas of parameters held fixed
     "guard_sigma": 1.0,
-    "switch_to_plain": True,     # fall back to nuisance=False where the error model fails (core.py)
+    "switch_to_plain": False,    # fall back to nuisance=False where the error model fails (core.py)
     "switch_sigma": 2.0,         # ... a bias moved by more than this from the plain solution
     "switch_variance_factor": 9.0,  # ... and the nuisances this far above their prior
     "switch_max_sigma": 5.0,     # ... but not when the plain solution is farther than this          # warn where the nuisances move a bias > this many sigma from plain
+    "error_model": "estimate",   # 'estimate' | 'prior': GNSS/INS error model of the nuisances (error_model.py)
+    "error_model_iteration": 1,  # iteration (0-based) whose normal equations estimate the model
+    "error_model_fit": "tau",    # 'tau': correlation times (sigmas: the priors); 'all': sigmas too
+    "error_model_seconds": 0.5,  # s, finest node spacing of the estimation layout
+    "error_model_min_gain": 10.0,  # 2 delta log L_R the estimate must gain over the prior model
+    "max_nuisance_nodes": 160,   # most nodes of all strips (dense normal matrix: 6 per node)
     "attitude_model": "auto",
     "attitude_auto_deg": 1.0,    # 'auto': full attitude when a strip's crab or pitch exceeds this    # 'auto' | 'full' | 'quasi': bias partials (calibration/attitude.py)
 }
@@ -105,6 +111,11 @@ def _options(options: dict) -> dict:
         raise InputError(f"unknown calibration option(s) {unknown}; known: {', '.join(sorted(DEFAULTS))}")
     opts = dict(DEFAULTS)
     opts.update(options)
+    if opts["error_model"] not in ("estimate", "prior"):
+        raise InputError("error_model must be 'estimate' (from the data, the --gnss-*/--ins-* figures "
+                         "as priors) or 'prior' (the figures as they are)")
+    if not int(opts["max_nuisance_nodes"]) >= 2 or not float(opts["error_model_seconds"]) > 0:
+        raise InputError("max_nuisance_nodes must be at least 2 and error_model_seconds positive")
     if opts["normal"] not in ("plane", "triangle"):
         raise InputError("normal must be 'plane' or 'triangle'")
     for key in ("max_distance", "max_edge", "tile_size", "cluster_seconds", "dt", "position_tau_s",

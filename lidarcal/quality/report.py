@@ -114,15 +114,24 @@ def _model_sections(rep, est: dict) -> None:
     switched = est.get("switched_from_nuisance")
     if switched:
         rep.paragraph(f"Calibrated without GNSS/INS nuisances: {switched.get('reason', '')}.")
-    seen = est.get("error_model") or (switched or {}).get("error_model") or {}
+    seen = dict(est.get("error_model") or (switched or {}).get("error_model") or {})
+    how = seen.pop("model", None)
+    if how:
+        gain = how.get("likelihood_gain")
+        rep.paragraph(f"GNSS/INS error model used: {how.get('used', '?')} ({how.get('method', '')}"
+                      + (f"; 2 delta log L {gain:.1f} against the prior model" if gain is not None else "")
+                      + (f"; nodes {how['node_seconds']:.2f} s apart" if how.get("node_seconds") else "")
+                      + ").")
     if seen:
         g = _fmt
-        rep.table([[k, v.get("unit", ""), g(v.get("prior_sigma"), ".3g"), g(v.get("prior_tau_s"), ".3g"),
+        rep.table([[k, v.get("unit", ""), g(v.get("sigma"), ".3g"), g(v.get("tau_s"), ".3g"),
+                    g(v.get("prior_sigma"), ".3g"), g(v.get("prior_tau_s"), ".3g"),
                     g(v.get("rms"), ".3g"), g(v.get("variance_factor"), ".2f"), g(v.get("implied_tau_s"), ".3g")]
                    for k, v in seen.items()],
-                  ["component", "unit", "prior sigma", "prior tau (s)", "RMS estimated", "variance factor",
-                   "implied tau (s)"],
-                  caption="GNSS/INS error model: prior and as seen in the estimated nuisances")
+                  ["component", "unit", "sigma used", "tau used (s)", "prior sigma", "prior tau (s)",
+                   "RMS estimated", "variance factor", "implied tau (s)"],
+                  caption="GNSS/INS error model: used, the prior (--gnss-*/--ins-*), and as seen in the "
+                          "estimated nuisances")
     plain = est.get("plain_solution") or (switched or {}).get("plain_solution") or {}
     rows = [[k, _fmt(v.get("shift_sigma"), "+.2f")] for k, v in plain.items()] if plain else []
     if rows:
