@@ -1,0 +1,124 @@
+"""The GNSS/INS error model estimated from the data (lidarcal.calibration.error_model;
+docs/calibration.md, *The error model estimated from the data*): REML against a known answer,
+synthetic observations of first-order Gauss-Markov series with known sigma and tau."""
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from lidarcal.calibration.error_model import RemlProblem, estimate_error_model, gm_blocks, node_spacing
+from lidarcal.calibration.nuisance import gauss_markov_precision
+
+M = 8
+
+
+def _gm(n, dt, sigma, tau, rng):
+    rho = np.exp(-dt / tau)
+    x = np.empty(n)
+    x[0] = rng.normal(0, sigma)
+    w = rng.normal(0, sigma * np.sqrt(1 - rho ** 2), n)
+    for i in range(1, n):
+        x[i] = rho * x[i - 1] + w[i]
+    return x
+
+
+def _synthetic(seed, sig, taus, h=0.5, n_strips=4, span=10.0, n_obs=2500, noise=0.01, exact=False):
+    """Normal equations of scalar observations ``l = a.b + sum_c g_c e_c(t) + noise``: 8 biases
+    with random columns, six GM error series per strip (sampled finely, linear nodes ``h``
+    apart in the model; ``exact``: the process at the nodes, linear between them, i.e. the
+    model holds exactly), attitude columns scaled by a 600 m lever like Habib Eq. 8's."""
+    rng = np.random.default_rng(seed)
+    k = int(round(span / h)) + 1
+    strip_nodes = [(s * k, k, h) for s in range(n_strips)]
+    P = M + 6 * k * n_strips
+    As, ls = [], []
+    bias = rng.normal(0, 1, M)
+    fdt = 0.05
+    nf = int(span / fdt) + 1
+    for s in range(n_strips):
+        proc = np.stack([_gm(nf, fdt, sig[c], taus[c], rng) for c in range(6)], 1)
+        t = rng.uniform(0, span, n_obs)
+        coef = rng.normal(0, 1, (n_obs, 6))
+        coef[:, 3:] *= 600.0
+        A = np.zeros((n_obs, P))
+        A[:, :M] = rng.normal(0, 0.3, (n_obs, M))
+        f = t / h
+        j = np.clip(np.floor(f).astype(int), 0, k - 2)
+        fr = f - j
+        rows = np.arange(n_obs)
+        for c in range(6):
+            A[rows, M + 6 * (s * k + j) + c] += coef[:, c] * (1 - fr)
+            A[rows, M + 6 * (s * k + j + 1) + c] += coef[:, c] * fr
+        As.append(A)
+        if exact:
+            xn = np.stack([_gm(k, h, sig[c], taus[c], rng) for c in range(6)], 1)
+            e = xn[j] * (1 - fr)[:, None] + xn[j + 1] * fr[:, None]
+        else:
+            e = proc[np.round(t / fdt).astype(int)]
+        ls.append(A[:, :M] @ bias + np.sum(coef * e, 1) + rng.normal(0, noise, n_obs))
+    A, l = np.vstack(As), np.concatenate(ls)
+    w = np.full(l.size, 100.0)       # a-priori 0.1 m: the variance factor is estimated
+    return SimpleNamespace(N=A.T @ (A * w[:, None]), b=A.T @ (w * l), lpl=float(w @ (l * l)), q=l.size), \
+        strip_nodes
+
+
+SIG = np.array([0.02, 0.02, 0.03, *np.radians([0.0015, 0.0015, 0.003])])
+
+
+def test_gm_blocks_are_the_exact_gauss_markov_precision_and_its_determinant():
+    nodes = [(0, 5, 0.7), (5, 3, 1.1)]
+    taus = [2.0] * 3 + [5.0] * 3
+    r, c, v, logdet_cov = gm_blocks(nodes, SIG, taus, np.arange(48))
+    Q = np.zeros((48, 48))
+    np.add.at(Q, (r, c), v)
+    ref = np.zeros((48, 48))
+    for o, k, h in nodes:
+        for comp in range(6):
+            ix = 6 * (o + np.arange(k)) + comp
+            ref[np.ix_(ix, ix)] = gauss_markov_precision(k, h, SIG[comp], taus[comp])
+    assert np.allclose(Q, ref, rtol=1e-10, atol=0)
+    assert logdet_cov == pytest.approx(-np.linalg.slogdet(ref)[1], rel=1e-9)
+
+
+@pytest.mark.parametrize("taus, span, h", [([2.0] * 3 + [1.0] * 3, 10.0, 0.5),
+                                           ([30.0] * 3 + [60.0] * 3, 120.0, 3.0)])
+def test_reml_recovers_the_simulated_sigma_and_tau(taus, span, h):
+    """Known answer: the estimator recovers the correlation times within 35 % and the sigmas
+    within 25 % (``error_model_fit='all'``), starting from a wrong prior (tau 30 s / 60 s,
+    attitude sigmas 5/3 of the truth)."""
+    ne, nodes = _synthetic(1, SIG, taus, h=h, span=span)
+    prior = SIG * np.array([1, 1, 1, 5 / 3, 5 / 3, 5 / 3])
+    sig, tau, info = estimate_error_model(ne, np.ones(M, bool), nodes, prior, [30.0] * 3 + [60.0] * 3,
+                                          {"error_model_fit": "all"})
+    assert info["used"] == "estimate"
+    assert np.allclose(tau, taus, rtol=0.35), tau
+    assert np.allclose(sig, SIG, rtol=0.25), sig / SIG
+
+
+def test_the_prior_is_kept_when_the_data_do_not_contradict_it():
+    """When the prior is the truth (and the node model exact) the likelihood gain of the
+    estimate stays below the threshold (a likelihood-ratio test): the prior is used as given."""
+    taus = [30.0] * 3 + [60.0] * 3
+    ne, nodes = _synthetic(2, SIG, taus, h=3.0, span=120.0, exact=True)
+    sig, tau, info = estimate_error_model(ne, np.ones(M, bool), nodes, SIG, taus, {})
+    assert info["used"] == "prior" and info["likelihood_gain"] < info["min_gain"]
+    assert list(tau) == taus and np.array_equal(sig, SIG)
+
+
+def test_remlproblem_drops_components_that_are_not_nuisances():
+    ne, nodes = _synthetic(3, SIG, [5.0] * 6, n_strips=2, n_obs=400)
+    sig = SIG.copy()
+    sig[2] = 0.0                      # vertical shift held at zero (vertical_nuisance=False)
+    prob = RemlProblem(ne.N, ne.b, ne.lpl, ne.q, np.arange(M), nodes, sig)
+    assert prob.C0.shape[0] == M + 5 * sum(k for _, k, _ in nodes)
+    assert np.isfinite(prob.minus2loglik(np.log([0.01, 1, 1, 1, 5.0, 5.0])))
+
+
+def test_node_spacing_follows_tau_within_its_bounds():
+    opts = {"nuisance_seconds": 3.0, "max_nuisance_nodes": 160}
+    assert node_spacing([2.0] * 6, SIG, [10.0] * 5, opts) == pytest.approx(1.0)
+    assert node_spacing([60.0] * 6, SIG, [10.0] * 5, opts) == pytest.approx(3.0)
+    # the node budget: 10 strips of 100 s cannot have nodes 0.25 s apart
+    dt = node_spacing([0.5] * 6, SIG, [100.0] * 10, opts)
+    assert dt == pytest.approx(1000.0 / 150.0)
+    assert node_spacing([0.5] * 6, SIG, [10.0] * 2, opts, floor_s=0.5) == pytest.approx(0.5)
