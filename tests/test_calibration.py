@@ -708,7 +708,8 @@ def test_estimated_error_model_sees_the_simulated_process():
 
 
 def test_switch_to_plain_where_the_error_model_does_not_fit():
-    """The acting guard's mechanism (thresholds forced to 0 here; the detection itself is
+    """The acting guard's mechanism (off by default since the error model is estimated;
+    thresholds forced to 0 here; the detection itself is
     measured by benchmarks/robustness_calibration.py): the calibration is made again without
     nuisances and says why; with ``switch_to_plain=False`` it keeps the nuisances."""
     from lidarcal.calibration import calibrate
@@ -718,7 +719,7 @@ def test_switch_to_plain_where_the_error_model_does_not_fit():
     for i, s in enumerate(strips):
         s.xyz[:, 1] += 0.12 * (1 if i % 2 else -1) * np.cos(s.gps_time / 0.7)
     res = calibrate(strips, traj, iterations=4, max_tiles_per_pair=12, switch_variance_factor=0.0,
-                    switch_sigma=0.0, switch_max_sigma=1e9)
+                    switch_sigma=0.0, switch_max_sigma=1e9, switch_to_plain=True)
     assert "switched_from_nuisance" in res.estimability
     assert res.options["nuisance"] is False and not res.trajectory_errors
     assert res.warnings[0].startswith("the GNSS/INS error model does not fit this flight")
@@ -726,6 +727,6 @@ def test_switch_to_plain_where_the_error_model_does_not_fit():
     assert "switched_from_nuisance" not in res2.estimability and res2.trajectory_errors
     far = max(abs(v["shift_sigma"]) for v in res2.estimability["plain_solution"].values())
     res3 = calibrate(strips, traj, iterations=4, max_tiles_per_pair=12, switch_variance_factor=0.0,
-                     switch_sigma=0.0, switch_max_sigma=0.5 * far)    # plain too far: kept
+                     switch_sigma=0.0, switch_max_sigma=0.5 * far, switch_to_plain=True)  # too far: kept
     assert "switched_from_nuisance" not in res3.estimability and res3.trajectory_errors
     assert any("the nuisance solution is kept" in w for w in res3.warnings)
