@@ -14,7 +14,7 @@ from ..biasmodel import PARAM_NAMES
 from ..errors import DegenerateError, InputError
 from ..progress import check, tick
 from .attitude import choose_model
-from .error_model import estimate_error_model, node_spacing
+from .error_model import estimate_error_model, node_spacing, prior_model_covariance
 from .nuisance import error_model, estimated_error_model, nuisance_layout, nuisance_prior
 from .options import _options, _select_params
 from .result import CalibrationResult
@@ -82,14 +82,10 @@ def calibrate(strips, trajectory, control=None, pairs="auto", params=None, progr
     # step 3a: structural rules (Habib Section 2.2)
     rules, cands = structural_rules(pair_list, has_vctrl, forced)
 
-    # step 4: nuisance parameters, the trajectory errors as Gauss-Markov series; with
-    # error_model='estimate' first laid out finely for the estimation of their model (step 4b)
+    # step 4: nuisance parameters, the trajectory errors as Gauss-Markov series (their model
+    # estimated in step 4b with error_model='estimate')
     estimate = bool(opts["nuisance"]) and opts["error_model"] == "estimate"
-    spans = [float(np.ptp(d.t)) if d.t.size else 0.0 for d in data]
-    node_dt = opts["nuisance_seconds"]
-    if estimate:
-        node_dt = node_spacing([opts["error_model_seconds"] * 2.0] * 6, [1.0] * 6, spans, opts)
-    strip_nodes, n_node = nuisance_layout(data, node_dt)
+    strip_nodes, n_node = nuisance_layout(data, opts["nuisance_seconds"])
     P = M + (6 * n_node if opts["nuisance"] else 0)
     prior = None
     model_info = None
@@ -133,16 +129,11 @@ def calibrate(strips, trajectory, control=None, pairs="auto", params=None, progr
             est = choose_parameters(sums.ne, sums.betas, cands, rules, forced, opts)
             solved = est.solved
         if estimate and it == min(int(opts["error_model_iteration"]), n_iter - 1):
-            # step 4b: the GNSS/INS error model from this iteration's normal equations (REML,
-            # error_model.py): after the first solution, with the robust weights on
-            nui_sig, nui_tau, model_info = estimate_error_model(sums.ne, solved, strip_nodes, nui_sig,
-                                                                nui_tau, opts)
-            ws, strip_nodes, n_node, xfull, sums = _relayout(ws, data, strip_nodes, spans, nui_sig, nui_tau,
-                                                             node_dt, opts, delta, xfull, sums, it, n_iter,
-                                                             scale, progress, cancel)
+            # step 4b: the GNSS/INS error model from this iteration (REML, error_model.py)
+            ws, strip_nodes, n_node, xfull, sums, nui_sig, nui_tau, model_info = _estimate_step(
+                ws, data, strip_nodes, nui_sig, nui_tau, opts, delta, xfull, sums, solved, it, n_iter, scale,
+                progress, cancel)
             P = ws.P
-            model_info.update(node_seconds=float(max((st for _, _, st in strip_nodes), default=0.0)),
-                              nodes=int(n_node))
             prior = nuisance_prior(strip_nodes, n_node, nui_sig, nui_tau)
         # Habib Eq. 25, 26, 28 with the nuisances and their prior
         sol = solve(sums.ne, solved, prior=prior, consider=consider, carried=carried)
@@ -168,6 +159,8 @@ def calibrate(strips, trajectory, control=None, pairs="auto", params=None, progr
 
     # step 6: the reported covariance
     sol.covariance = final_covariance(sol, prior, opts, n, solved)
+    if model_info is not None and model_info.get("used") == "estimate":
+        _honest_under_prior(sol, sums.ne, solved, prior, strip_nodes, error_model(opts, has_vctrl), model_info)
     warnings.extend(correlation_warnings(sol.covariance, solved, opts["corr_warn"]))
     guard = {}
     if opts["nuisance"]:
@@ -191,28 +184,66 @@ def calibrate(strips, trajectory, control=None, pairs="auto", params=None, progr
                          "geometry_s": t_geom, "iterations_s": t_iter})
 
 
-def _relayout(ws, data, strip_nodes, spans, sig, taus, node_dt, opts, delta, xfull, sums, it, n_iter,
-              scale, progress, cancel):
-    """The nuisance layout for the estimated error model (nodes at most tau/2 apart, bounded:
-    :func:`node_spacing`); when it differs from the estimation layout, the iteration's sums
-    are made again on it, the current nuisances interpolated to the new nodes."""
-    dt = node_spacing(taus, sig, spans, opts, floor_s=node_dt)
-    new_nodes, new_n = nuisance_layout(data, dt)
-    if [k for _, k, _ in new_nodes] == [k for _, k, _ in strip_nodes]:
-        nuisance_layout(data, node_dt)      # keep the layout of the sums (node indices)
-        return ws, strip_nodes, sum(k for _, k, _ in strip_nodes), xfull, sums
+def _honest_under_prior(sol, ne, solved, prior, strip_nodes, user, model_info) -> None:
+    """Honest sigmas when the estimated error model is used: per bias the larger of the reported
+    sigma and the one the estimate has if the errors follow the user's prior model instead
+    (:func:`lidarcal.calibration.error_model.prior_model_covariance`); correlations kept."""
+    alt = prior_model_covariance(ne, solved, prior, strip_nodes, user[0], user[1], sol.sigma0)
+    s_rep = np.sqrt(np.clip(np.diag(sol.covariance), 0, None))
+    s_alt = np.sqrt(np.clip(np.diag(alt), 0, None))
+    s_new = np.maximum(s_rep, s_alt)
+    f = np.where(s_rep > 0, s_new / np.where(s_rep > 0, s_rep, 1.0), 1.0)
+    sol.covariance = sol.covariance * np.outer(f, f)
+    model_info["sigma_under_prior"] = s_alt.tolist()
+
+
+def _interpolate_nodes(xfull, old_nodes, new_nodes, n_new: int) -> np.ndarray:
+    """Biases and nuisances of ``xfull`` with the nuisance series moved to other nodes
+    (linear interpolation along each strip's time)."""
     old = np.asarray(xfull[M:], float).reshape(-1, 6)
-    new = np.zeros((new_n, 6))
-    for (o0, k0, h0), (o1, k1, h1) in zip(strip_nodes, new_nodes):
+    new = np.zeros((n_new, 6))
+    for (o0, k0, h0), (o1, k1, h1) in zip(old_nodes, new_nodes):
         t_old, t_new = np.arange(k0) * h0, np.arange(k1) * h1
         for c in range(6):
             new[o1:o1 + k1, c] = np.interp(t_new, t_old, old[o0:o0 + k0, c]) if k0 > 1 else old[o0, c]
-    P = M + 6 * new_n
-    ws = Workspace(data, ws.pairs, opts, P, control_xyz=ws.control_xyz, ctrl_ok_ids=ws.ctrl_ok_ids,
-                   near_local=ws.near_local, caches=ws.caches, ctrl_caches=ws.ctrl_caches)
-    xfull = np.concatenate([np.asarray(delta, float), new.ravel()])
-    sums = iteration_sums(ws, it, n_iter, delta, scale, xfull, progress, cancel)
-    return ws, new_nodes, new_n, xfull, sums
+    return np.concatenate([np.asarray(xfull[:M], float), new.ravel()])
+
+
+def _sums_on(ws, data, node_dt, old_nodes, xfull, opts, delta, it, n_iter, scale, progress, cancel):
+    """The iteration's sums on the nuisance layout of spacing ``node_dt`` (a new workspace
+    sharing the tile caches; the current nuisances interpolated to its nodes)."""
+    nodes, n_node = nuisance_layout(data, node_dt)
+    ws2 = Workspace(data, ws.pairs, opts, M + 6 * n_node, control_xyz=ws.control_xyz,
+                    ctrl_ok_ids=ws.ctrl_ok_ids, near_local=ws.near_local, caches=ws.caches,
+                    ctrl_caches=ws.ctrl_caches)
+    x2 = _interpolate_nodes(xfull, old_nodes, nodes, n_node)
+    x2[:M] = delta
+    return ws2, nodes, n_node, x2, iteration_sums(ws2, it, n_iter, delta, scale, x2, progress, cancel)
+
+
+def _estimate_step(ws, data, strip_nodes, sig, taus, opts, delta, xfull, sums, solved, it, n_iter, scale,
+                   progress, cancel):
+    """Step 4b (docs/calibration.md, *The error model estimated from the data*): this
+    iteration's sums on a fine layout (nodes ``error_model_seconds`` apart, within
+    ``max_nuisance_nodes``), the REML choice between the prior and an estimated short-correlated
+    model (:func:`lidarcal.calibration.error_model.estimate_error_model`), and the layout and
+    sums that model needs. Returns the new state and ``estimability.error_model['model']``."""
+    spans = [float(np.ptp(d.t)) if d.t.size else 0.0 for d in data]
+    fine_dt = node_spacing([2.0 * float(opts["error_model_seconds"])] * 6, [1.0] * 6, spans, opts)
+    wf, fnodes, fn, xf, fsums = _sums_on(ws, data, fine_dt, strip_nodes, xfull, opts, delta, it, n_iter,
+                                         scale, progress, cancel)
+    sig2, taus2, info = estimate_error_model(fsums.ne, solved, fnodes, sig, taus, opts)
+    if info["used"] == "prior":
+        nuisance_layout(data, opts["nuisance_seconds"])      # back to the layout of ``sums``
+        info.update(node_seconds=float(max((h for _, _, h in strip_nodes), default=0.0)),
+                    nodes=int(sum(k for _, k, _ in strip_nodes)))
+        return ws, strip_nodes, info["nodes"], xfull, sums, sig, taus, info
+    dt = node_spacing(taus2, sig2, spans, opts, floor_s=fine_dt)
+    if abs(dt - fine_dt) > 1e-9:
+        wf, fnodes, fn, xf, fsums = _sums_on(wf, data, dt, fnodes, xf, opts, delta, it, n_iter, scale,
+                                             progress, cancel)
+    info.update(node_seconds=float(max((h for _, _, h in fnodes), default=0.0)), nodes=int(fn))
+    return wf, fnodes, fn, xf, fsums, sig2, taus2, info
 
 
 def _nuisance_diagnostics(sol, strip_nodes, nui_sig, nui_tau, ne, solved, delta, opts, warnings) -> dict:

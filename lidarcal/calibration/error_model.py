@@ -36,7 +36,7 @@ from scipy import optimize
 from scipy.sparse.linalg import splu
 
 #: bounds of the estimated parameters (sigma scales relative to the prior; tau in s)
-SCALE_BOUNDS = (0.1, 10.0)
+SCALE_BOUNDS = (0.01, 10.0)
 TAU_BOUNDS = (0.2, 1000.0)
 #: component groups: horizontal shifts, vertical shift, attitude (pitch, roll, heading)
 GROUPS = (0, 0, 1, 2, 2, 2)
@@ -74,13 +74,55 @@ def gm_blocks(strip_nodes, sig, taus, index) -> Tuple[np.ndarray, np.ndarray, np
     return np.concatenate(rows), np.concatenate(cols), np.concatenate(vals), logdet_cov
 
 
+def two_scale_blocks(strip_nodes, sig, taus, sig_s, taus_s, index):
+    """As :func:`gm_blocks` for the sum of two independent GM processes per component, a long
+    one (``sig``, ``taus``: the prior) and a short one (``sig_s``, ``taus_s``): per strip the
+    node covariance ``s_L^2 rho_L^|i-j| + s_S^2 rho_S^|i-j|`` is inverted (dense, k x k)."""
+    rows, cols, vals = [], [], []
+    logdet_cov = 0.0
+    for o, k, step in strip_nodes:
+        lag = np.abs(np.subtract.outer(np.arange(k), np.arange(k))) * float(step)
+        for c in range(6):
+            if not sig[c] > 0:
+                continue
+            ix = index[6 * (o + np.arange(k)) + c]
+            S = float(sig[c]) ** 2 * np.exp(-lag / float(taus[c]))
+            if sig_s[c] > 0:
+                S = S + float(sig_s[c]) ** 2 * np.exp(-lag / float(taus_s[c]))
+            L = np.linalg.cholesky(S)
+            Li = np.linalg.inv(L)
+            Q = Li.T @ Li
+            logdet_cov += 2.0 * float(np.sum(np.log(np.diag(L))))
+            rr, cc = np.meshgrid(ix, ix, indexing="ij")
+            rows.append(rr.ravel()), cols.append(cc.ravel()), vals.append(Q.ravel())
+    if not rows:
+        return np.zeros(0, int), np.zeros(0, int), np.zeros(0), 0.0
+    return np.concatenate(rows), np.concatenate(cols), np.concatenate(vals), logdet_cov
+
+
+def two_scale_prior(strip_nodes, n_node: int, sig, taus, sig_s, taus_s) -> np.ndarray:
+    """Prior precision of all nodes for the two-scale model (:func:`two_scale_blocks`);
+    components with sigma 0 are held at zero by a stiff prior, as in
+    :func:`lidarcal.calibration.nuisance.nuisance_prior`."""
+    index = np.arange(6 * n_node)
+    r, c, v, _ = two_scale_blocks(strip_nodes, sig, taus, sig_s, taus_s, index)
+    prior = np.zeros((6 * n_node, 6 * n_node))
+    np.add.at(prior, (r, c), v)
+    for cpt in range(6):
+        if not sig[cpt] > 0:
+            ix = 6 * np.arange(n_node) + cpt
+            prior[ix, ix] = 1e16
+    return prior
+
+
 class RemlProblem:
     """The restricted likelihood of one iteration's normal equations as a function of the
     error model (module docstring). ``N``, ``b``, ``lpl``, ``q``: sums of the observations
     (weights as used); ``bias_idx``: solved biases (flat prior); the nuisances follow the 8
     biases, six per node, in ``strip_nodes`` order."""
 
-    def __init__(self, N, b, lpl: float, q: int, bias_idx, strip_nodes, prior_sig, n_bias: int = 8):
+    def __init__(self, N, b, lpl: float, q: int, bias_idx, strip_nodes, prior_sig, n_bias: int = 8,
+                 long_taus=None):
         prior_sig = np.asarray(prior_sig, float)
         n_node = sum(k for _, k, _ in strip_nodes)
         nui = np.arange(6 * n_node)
@@ -93,6 +135,8 @@ class RemlProblem:
         self.index = np.full(6 * n_node, -1, np.int64)
         self.index[nui[active]] = self.m + np.arange(int(active.sum()))
         self.strip_nodes, self.prior_sig = strip_nodes, prior_sig
+        # two-scale model: the prior (sigma, tau) as the long process, theta the short one
+        self.long_taus = None if long_taus is None else [float(t) for t in long_taus]
 
     def model(self, theta) -> Tuple[float, np.ndarray, List[float]]:
         """``(s0^2, sigmas (6,), taus (6,))`` of the parameter vector ``theta`` =
@@ -105,7 +149,11 @@ class RemlProblem:
     def minus2loglik(self, theta) -> float:
         """``-2 log L_R`` (module docstring, constants dropped); inf where C is not positive definite."""
         s02, sig, taus = self.model(theta)
-        r, c, v, logdet_cov = gm_blocks(self.strip_nodes, sig, taus, self.index)
+        if self.long_taus is None:
+            r, c, v, logdet_cov = gm_blocks(self.strip_nodes, sig, taus, self.index)
+        else:
+            r, c, v, logdet_cov = two_scale_blocks(self.strip_nodes, self.prior_sig, self.long_taus, sig, taus,
+                                                   self.index)
         n = self.C0.shape[0]
         C = (self.C0 / s02 + sp.csc_matrix((v, (r, c)), shape=(n, n))).tocsc()
         # equilibrated (unit diagonal; metres, radians and the unitless scale differ by 1e6)
@@ -137,7 +185,7 @@ def _clip(theta):
 
 
 def fit_error_model(prob: RemlProblem, prior_taus, s02: float, grid=(1.0, 4.0, 20.0, 100.0),
-                    max_eval: int = 160, free=(0, 1, 2, 3, 4, 5)) -> dict:
+                    max_eval: int = 160, free=(0, 1, 2, 3, 4, 5), two_scale: bool = False) -> dict:
     """REML estimate of the error model: the best of a coarse grid of correlation times
     (position x attitude), then L-BFGS-B (finite differences) on all six log-parameters (bounded).
 
@@ -154,12 +202,16 @@ def fit_error_model(prob: RemlProblem, prior_taus, s02: float, grid=(1.0, 4.0, 2
     ls0 = math.log(max(s02, 1e-12))
     # the prior model: only s0^2 free (a 1-D search in log s0^2)
     tp, ta = math.log(prior_taus[0]), math.log(prior_taus[3])
-    res0 = optimize.minimize_scalar(lambda u: f([u, 0, 0, 0, tp, ta]), bracket=(ls0 - 1, ls0 + 1),
+    # two-scale: the null is the prior alone (the short process at the lowest scale)
+    a0 = math.log(SCALE_BOUNDS[0]) if two_scale else 0.0
+    res0 = optimize.minimize_scalar(lambda u: f([u, a0, a0, a0, tp, ta]), bracket=(ls0 - 1, ls0 + 1),
                                     options={"xtol": 1e-3, "maxiter": 40})
-    prior_theta = np.array([res0.x, 0, 0, 0, tp, ta])
+    prior_theta = np.array([res0.x, a0, a0, a0, tp, ta])
     prior_m2ll = float(res0.fun)
     n_eval = int(res0.nfev)
     best, best_v = prior_theta, prior_m2ll
+    if two_scale:
+        grid = (0.5, 1.0, 2.0, 4.0)
     for gp in grid:
         for ga in grid:
             th = np.array([res0.x, 0, 0, 0, math.log(gp), math.log(ga)])
@@ -187,32 +239,50 @@ def fit_error_model(prob: RemlProblem, prior_taus, s02: float, grid=(1.0, 4.0, 2
             "prior_m2ll": prior_m2ll, "evaluations": n_eval}
 
 
-def estimate_error_model(ne, solved, strip_nodes, prior_sig, prior_taus, opts) -> Tuple[np.ndarray, List[float], dict]:
-    """The error model to use (sigmas (6,), taus (6,)) and how it was found (the entry
+def estimate_error_model(ne, solved, strip_nodes, prior_sig, prior_taus, opts):
+    """The error model to use and how it was found (the entry
     ``estimability.error_model['model']`` of calibration.json): REML on the normal equations
-    ``ne`` of the first iteration, laid out on ``strip_nodes`` (module docstring)."""
+    ``ne`` of one iteration, laid out on ``strip_nodes`` (module docstring). Returns
+    ``(sigmas (6,), taus (6,), info)``."""
     idx = np.flatnonzero(np.asarray(solved, bool))
-    prob = RemlProblem(ne.N, ne.b, ne.lpl, ne.q, idx, strip_nodes, prior_sig)
-    # the plain weighted solution's variance factor starts the search
+    min_gain = float(opts.get("error_model_min_gain", 10.0))
     Nb = ne.N[np.ix_(idx, idx)]
-    try:
+    try:   # the plain weighted solution's variance factor starts the search
         xb = np.linalg.solve(Nb, ne.b[idx])
         s02 = max((ne.lpl - float(ne.b[idx] @ xb)) / max(ne.q - idx.size, 1), 1e-12)
     except np.linalg.LinAlgError:
         s02 = 1.0
-    free = (0, 4, 5) if opts.get("error_model_fit", "all") == "tau" else (0, 1, 2, 3, 4, 5)
+    mode = opts.get("error_model_fit", "auto")
+    free = (0, 1, 2, 3, 4, 5) if mode == "all" else (0, 4, 5)
+    prob = RemlProblem(ne.N, ne.b, ne.lpl, ne.q, idx, strip_nodes, prior_sig)
     fit = fit_error_model(prob, prior_taus, s02, free=free)
     gain = fit["prior_m2ll"] - fit["m2ll"]
-    use = gain > float(opts.get("error_model_min_gain", 10.0))
     s0e, sig_e, tau_e = prob.model(fit["theta"])
+    info = {"method": "REML on the normal equations of iteration %d, nodes as finely spaced as affordable "
+                      "(docs/calibration.md)" % int(opts.get("error_model_iteration", 1)),
+            "fit": mode, "likelihood_gain": float(gain), "min_gain": min_gain,
+            "evaluations": fit["evaluations"], "variance_factor_observations": float(s0e),
+            "prior": _describe(prior_sig, prior_taus), "estimate": _describe(sig_e, tau_e)}
+    use = gain > min_gain
+    reason = ("the estimate fits better than the prior (2 delta log L %.0f > %g)" % (gain, min_gain) if use
+              else "the data do not contradict the prior (2 delta log L %.1f <= %g)" % (gain, min_gain))
+    if use and mode == "auto":
+        # is the prior's long-correlated process there as well? the prior (long) plus the
+        # estimated short process against the short one alone
+        two = RemlProblem(ne.N, ne.b, ne.lpl, ne.q, idx, strip_nodes, prior_sig, long_taus=prior_taus)
+        fit2 = fit_error_model(two, prior_taus, s0e, free=(0, 4, 5), two_scale=True)
+        long_gain = fit["m2ll"] - fit2["m2ll"]
+        info["long_process_gain"] = float(long_gain)
+        info["evaluations"] += fit2["evaluations"]
+        if long_gain > min_gain:
+            use = False
+            reason = ("the prior's long-correlated process is seen in the data as well (2 delta log L "
+                      "%.0f > %g for prior + short against short alone): the prior model is kept" %
+                      (long_gain, min_gain))
+    info["used"], info["reason"] = ("estimate" if use else "prior"), reason
     sig = sig_e if use else np.asarray(prior_sig, float)
     taus = tau_e if use else list(map(float, prior_taus))
-    info = {"method": "REML on the first iteration's normal equations (docs/calibration.md)",
-            "used": "estimate" if use else "prior",
-            "likelihood_gain": float(gain), "min_gain": float(opts.get("error_model_min_gain", 10.0)),
-            "evaluations": fit["evaluations"], "variance_factor_observations": float(s0e),
-            "estimate": _describe(sig_e, tau_e), "prior": _describe(prior_sig, prior_taus),
-            "used_model": _describe(sig, taus)}
+    info["used_model"] = _describe(sig, taus)
     return np.asarray(sig, float), [float(t) for t in taus], info
 
 
@@ -242,3 +312,44 @@ def node_spacing(taus, sig, strip_spans, opts, floor_s: Optional[float] = None) 
     if floor_s:
         dt = max(dt, float(floor_s))
     return float(dt)
+
+
+def prior_model_covariance(ne, solved, prior, strip_nodes, sig_prior, taus_prior, sigma0: float) -> np.ndarray:
+    """Covariance (8, 8) of the biases estimated with the nuisance precision ``prior`` (the
+    estimated model) if the GNSS/INS errors follow the user's prior model instead
+    (``sig_prior``, ``taus_prior``: e.g. a long-correlated process the estimate cannot tell
+    from the nugget of the point-patch pairs). The estimate is linear,
+    ``z = (N + Q)^-1 (A'W l)`` with the nuisance columns shared by both models, so its error
+    covariance is ``(N + Q)^-1 (s0^2 N + Q S Q) (N + Q)^-1`` with ``S`` the prior's node
+    covariance (``sigma^2 exp(-|dt| / tau)`` per strip and component): a sandwich that equals
+    the model covariance ``(N + Q)^-1`` when both models agree (docs/calibration.md)."""
+    M = 8
+    idx = np.flatnonzero(np.asarray(solved, bool))
+    n_nui = ne.N.shape[0] - M
+    full = np.concatenate([idx, M + np.arange(n_nui)])
+    m = idx.size
+    N = ne.N[np.ix_(full, full)]
+    Q = np.asarray(prior, float)
+    stiff = np.diag(Q) > 1e15                      # components held at zero
+    S = np.zeros((n_nui, n_nui))
+    for o, k, step in strip_nodes:
+        lag = np.abs(np.subtract.outer(np.arange(k), np.arange(k))) * float(step)
+        for c in range(6):
+            if sig_prior[c] > 0:
+                ix = 6 * (o + np.arange(k)) + c
+                S[np.ix_(ix, ix)] = float(sig_prior[c]) ** 2 * np.exp(-lag / float(taus_prior[c]))
+    S[stiff, :] = 0.0
+    S[:, stiff] = 0.0
+    Nf = N.copy()
+    Nf[m:, m:] += Q
+    rhs = np.zeros((full.size, m))
+    rhs[np.arange(m), np.arange(m)] = 1.0
+    K = np.linalg.solve(Nf, rhs).T                 # rows of (N + Q)^-1 for the biases
+    meat = max(float(sigma0), 1.0) ** 2 * N
+    Qm = Q.copy()
+    Qm[stiff, :] = 0.0
+    Qm[:, stiff] = 0.0
+    meat[m:, m:] += Qm @ S @ Qm
+    cov = np.zeros((M, M))
+    cov[np.ix_(idx, idx)] = K @ meat @ K.T
+    return cov

@@ -58,7 +58,7 @@ DEFAULTS = {
     "switch_max_sigma": 5.0,     # ... but not when the plain solution is farther than this          # warn where the nuisances move a bias > this many sigma from plain
     "error_model": "estimate",   # 'estimate' | 'prior': GNSS/INS error model of the nuisances (error_model.py)
     "error_model_iteration": 1,  # iteration (0-based) whose normal equations estimate the model
-    "error_model_fit": "tau",    # 'tau': correlation times (sigmas: the priors); 'all': sigmas too
+    "error_model_fit": "tau",    # 'tau': correlation times (sigmas: the priors); 'all': sigmas too; 'auto'
     "error_model_seconds": 0.5,  # s, finest node spacing of the estimation layout
     "error_model_min_gain": 10.0,  # 2 delta log L_R the estimate must gain over the prior model
     "max_nuisance_nodes": 160,   # most nodes of all strips (dense normal matrix: 6 per node)
