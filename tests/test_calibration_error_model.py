@@ -122,3 +122,41 @@ def test_node_spacing_follows_tau_within_its_bounds():
     dt = node_spacing([0.5] * 6, SIG, [100.0] * 10, opts)
     assert dt == pytest.approx(1000.0 / 150.0)
     assert node_spacing([0.5] * 6, SIG, [10.0] * 2, opts, floor_s=0.5) == pytest.approx(0.5)
+
+
+def test_prior_model_covariance_is_the_error_covariance_under_the_prior():
+    """Known answer (Monte Carlo): biases estimated with a short-correlated nuisance model while
+    the errors follow a long-correlated one; the sandwich of prior_model_covariance matches the
+    empirical covariance of the estimates, and equals (N + Q)^-1 when both models agree."""
+    from lidarcal.calibration.error_model import prior_model_covariance
+    from lidarcal.calibration.nuisance import nuisance_prior
+
+    rng = np.random.default_rng(7)
+    nodes = [(0, 5, 2.0), (5, 5, 2.0)]
+    n_nui = 60
+    n_obs = 300
+    A = rng.normal(0, 1, (n_obs, M + n_nui))
+    A[:, M:] *= (rng.random((n_obs, n_nui)) < 0.15)          # each pair sees a few nodes
+    A[:, M:] *= 20.0
+    ne = SimpleNamespace(N=A.T @ A)
+    solved = np.ones(M, bool)
+    sig = np.array([0.02, 0.02, 0.03, 1e-4, 1e-4, 2e-4])
+    long_t, short_t = [60.0] * 6, [0.5] * 6
+    Q_long = nuisance_prior(nodes, 10, sig, long_t)
+    Q_short = nuisance_prior(nodes, 10, sig, short_t)
+    # identity: both models agree
+    cov_same = prior_model_covariance(ne, solved, Q_long, nodes, sig, long_t, 1.0)
+    Nf = ne.N.copy()
+    Nf[M:, M:] += Q_long
+    assert np.allclose(cov_same, np.linalg.inv(Nf)[:M, :M], rtol=1e-6, atol=1e-12)
+    # Monte Carlo: estimate with Q_short, errors from the long model
+    cov = prior_model_covariance(ne, solved, Q_short, nodes, sig, long_t, 1.0)
+    Ls = np.linalg.cholesky(np.linalg.inv(Q_long))
+    Nf = ne.N.copy()
+    Nf[M:, M:] += Q_short
+    X = Ls @ rng.normal(size=(n_nui, 3000))
+    L = A[:, M:] @ X + rng.normal(size=(n_obs, 3000))
+    est = (np.linalg.inv(Nf)[:M] @ A.T) @ L
+    emp = np.cov(est)
+    assert np.allclose(np.sqrt(np.diag(emp)), np.sqrt(np.diag(cov)), rtol=0.08)
+    assert np.all(np.diag(cov) >= np.diag(np.linalg.inv(Nf)[:M, :M]) * 0.99)

@@ -100,21 +100,6 @@ def two_scale_blocks(strip_nodes, sig, taus, sig_s, taus_s, index):
     return np.concatenate(rows), np.concatenate(cols), np.concatenate(vals), logdet_cov
 
 
-def two_scale_prior(strip_nodes, n_node: int, sig, taus, sig_s, taus_s) -> np.ndarray:
-    """Prior precision of all nodes for the two-scale model (:func:`two_scale_blocks`);
-    components with sigma 0 are held at zero by a stiff prior, as in
-    :func:`lidarcal.calibration.nuisance.nuisance_prior`."""
-    index = np.arange(6 * n_node)
-    r, c, v, _ = two_scale_blocks(strip_nodes, sig, taus, sig_s, taus_s, index)
-    prior = np.zeros((6 * n_node, 6 * n_node))
-    np.add.at(prior, (r, c), v)
-    for cpt in range(6):
-        if not sig[cpt] > 0:
-            ix = 6 * np.arange(n_node) + cpt
-            prior[ix, ix] = 1e16
-    return prior
-
-
 class RemlProblem:
     """The restricted likelihood of one iteration's normal equations as a function of the
     error model (module docstring). ``N``, ``b``, ``lpl``, ``q``: sums of the observations
@@ -252,7 +237,7 @@ def estimate_error_model(ne, solved, strip_nodes, prior_sig, prior_taus, opts):
         s02 = max((ne.lpl - float(ne.b[idx] @ xb)) / max(ne.q - idx.size, 1), 1e-12)
     except np.linalg.LinAlgError:
         s02 = 1.0
-    mode = opts.get("error_model_fit", "auto")
+    mode = opts.get("error_model_fit", "tau")
     free = (0, 1, 2, 3, 4, 5) if mode == "all" else (0, 4, 5)
     prob = RemlProblem(ne.N, ne.b, ne.lpl, ne.q, idx, strip_nodes, prior_sig)
     fit = fit_error_model(prob, prior_taus, s02, free=free)
