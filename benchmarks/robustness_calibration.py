@@ -19,7 +19,9 @@ GNSS/INS errors, so its RMSE of every point's 3D error against the truth is the 
 
 Missions are cached in ``--work`` (default ``/tmp/lidarcal_robustness``), so a part can be
 rerun without simulating again. Variants: ``default`` (the engine defaults), ``plain``
-(``nuisance=False``), ``quasi`` (Habib Eq. 8 instead of the full attitude), ``quasi_plain``.
+(``nuisance=False``), ``quasi`` (Habib Eq. 8 instead of the full attitude), ``quasi_plain``,
+``estimate`` (the GNSS/INS error model estimated from the data, acting guard off), ``oracle``
+(the row's simulated error model as prior, nodes tau/2 apart, acting guard off).
 """
 from __future__ import annotations
 
@@ -76,7 +78,8 @@ MATRIX = [
 
 VARIANTS = {"default": {}, "plain": {"nuisance": False}, "quasi": {"attitude_model": "quasi"},
             "quasi_plain": {"attitude_model": "quasi", "nuisance": False},
-            "oracle": {}}    # the row's true GNSS/INS error model as prior (oracle_options)
+            "oracle": {},    # the row's true GNSS/INS error model as prior (oracle_options)
+            "estimate": {"error_model": "estimate", "switch_to_plain": False}}
 
 
 def parse_only(text, n):

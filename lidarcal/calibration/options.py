@@ -52,11 +52,11 @@ DEFAULTS = {
     "vertical_sigma_m": 0.03,    # without it: GNSS vertical error per strip, added to dr/dZ
     "consider_sigma": {"dZ": 0.01, "dr": 0.10},  # a-priori sigmas of parameters held fixed
     "guard_sigma": 1.0,
-    "switch_to_plain": False,    # fall back to nuisance=False where the error model fails (core.py)
+    "switch_to_plain": True,     # fall back to nuisance=False where the error model fails (core.py)
     "switch_sigma": 2.0,         # ... a bias moved by more than this from the plain solution
     "switch_variance_factor": 9.0,  # ... and the nuisances this far above their prior
     "switch_max_sigma": 5.0,     # ... but not when the plain solution is farther than this          # warn where the nuisances move a bias > this many sigma from plain
-    "error_model": "estimate",   # 'estimate' | 'prior': GNSS/INS error model of the nuisances (error_model.py)
+    "error_model": "prior",      # 'prior' | 'estimate' (REML from the data, error_model.py; docs)
     "error_model_iteration": 1,  # iteration (0-based) whose normal equations estimate the model
     "error_model_fit": "tau",    # 'tau': correlation times (sigmas: the priors); 'all': sigmas too; 'auto'
     "error_model_seconds": 0.5,  # s, finest node spacing of the estimation layout
