@@ -160,3 +160,28 @@ def test_prior_model_covariance_is_the_error_covariance_under_the_prior():
     emp = np.cov(est)
     assert np.allclose(np.sqrt(np.diag(emp)), np.sqrt(np.diag(cov)), rtol=0.08)
     assert np.all(np.diag(cov) >= np.diag(np.linalg.inv(Nf)[:M, :M]) * 0.99)
+
+
+def test_report_shows_the_error_model_used_and_the_prior():
+    from lidarcal.quality.report import _model_sections
+
+    class Rep:
+        def __init__(self):
+            self.paragraphs, self.tables = [], []
+
+        def paragraph(self, text):
+            self.paragraphs.append(text)
+
+        def table(self, rows, header, caption=""):
+            self.tables.append((rows, header, caption))
+
+    est = {"error_model": {
+        "shift_X": {"unit": "m", "sigma": 0.02, "tau_s": 1.5, "prior_sigma": 0.02, "prior_tau_s": 30.0,
+                    "rms": 0.01, "variance_factor": 0.8, "implied_tau_s": 1.2},
+        "model": {"used": "estimate", "method": "REML", "likelihood_gain": 42.0, "node_seconds": 0.5}}}
+    rep = Rep()
+    _model_sections(rep, est)
+    assert any("used: estimate" in p and "42.0" in p for p in rep.paragraphs)
+    rows, header, _ = rep.tables[0]
+    assert len(rows) == 1 and rows[0][0] == "shift_X" and "tau used (s)" in header and "prior tau (s)" in header
+    assert rows[0][3] == "1.5" and rows[0][5] == "30"
