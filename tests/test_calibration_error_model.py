@@ -81,7 +81,7 @@ def test_gm_blocks_are_the_exact_gauss_markov_precision_and_its_determinant():
 
 
 @pytest.mark.parametrize("taus, span, h", [([2.0] * 3 + [1.0] * 3, 10.0, 0.5),
-                                           ([30.0] * 3 + [60.0] * 3, 120.0, 3.0)])
+                                           ([30.0] * 3 + [60.0] * 3, 100.0, 4.0)])
 def test_reml_recovers_the_simulated_sigma_and_tau(taus, span, h):
     """Known answer: the estimator recovers the correlation times within 35 % and the sigmas
     within 25 % (``error_model_fit='all'``), starting from a wrong prior (tau 30 s / 60 s,
@@ -99,7 +99,7 @@ def test_the_prior_is_kept_when_the_data_do_not_contradict_it():
     """When the prior is the truth (and the node model exact) the likelihood gain of the
     estimate stays below the threshold (a likelihood-ratio test): the prior is used as given."""
     taus = [30.0] * 3 + [60.0] * 3
-    ne, nodes = _synthetic(2, SIG, taus, h=3.0, span=120.0, exact=True)
+    ne, nodes = _synthetic(2, SIG, taus, h=4.0, span=100.0, exact=True)
     sig, tau, info = estimate_error_model(ne, np.ones(M, bool), nodes, SIG, taus, {})
     assert info["used"] == "prior" and info["likelihood_gain"] < info["min_gain"]
     assert list(tau) == taus and np.array_equal(sig, SIG)
