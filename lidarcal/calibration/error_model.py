@@ -15,15 +15,20 @@ nuisances), ``Q`` the GM precision of the nodes (:func:`gm_blocks`), ``s0^2`` th
 factor of the observations and ``q`` their number (Henderson's mixed-model equations; the
 redundancy correction of Helmert's variance-component estimate is what the ``log|C|`` term
 adds to the plain ``x'Qx / n`` of :func:`lidarcal.calibration.nuisance.estimated_error_model`).
-Estimated: ``s0^2``, one sigma scale for the horizontal shifts, one for the vertical shift,
-one for the three attitude errors (multiplying the priors' sigmas, so their ratios are the
-user's), and the correlation times of the position and of the attitude errors.
+Estimated (``error_model_fit``): ``'tau'`` (default) the variance factor ``s0^2`` and the
+correlation times of the position and of the attitude errors, the sigmas kept at the priors;
+``'all'`` also one sigma scale for the horizontal shifts, one for the vertical shift and one
+for the three attitude errors (multiplying the priors' sigmas); ``'auto'`` keeps the prior
+where the prior's long process plus a short one fits better than the short one alone
+(:func:`two_scale_blocks`). 'all' and 'auto' were measured worse on the robustness matrix
+(docs/calibration.md).
 
 Decision (how the user's priors are combined with the estimate): the prior is the null
 model; the estimate replaces it when it raises the restricted likelihood by more than
-``error_model_min_gain`` (``2 delta log L``; default 10, a likelihood-ratio test with five
-extra parameters at about the 7 % level), else the prior is kept. Sigmas are bounded to
-[1/10, 10] x the prior and correlation times to [0.2, 1000] s.
+``error_model_min_gain`` (``2 delta log L``; default 10, a likelihood-ratio test), else the
+prior is kept. Sigma scales are bounded to [0.01, 10] x the prior and correlation times to
+[0.2, 1000] s. The reported sigmas stay honest under the prior model as well
+(:func:`prior_model_covariance`).
 """
 from __future__ import annotations
 

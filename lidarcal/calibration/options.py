@@ -114,6 +114,8 @@ def _options(options: dict) -> dict:
     if opts["error_model"] not in ("estimate", "prior"):
         raise InputError("error_model must be 'estimate' (from the data, the --gnss-*/--ins-* figures "
                          "as priors) or 'prior' (the figures as they are)")
+    if opts["error_model_fit"] not in ("tau", "all", "auto"):
+        raise InputError("error_model_fit must be 'tau' (correlation times), 'all' (sigmas too) or 'auto'")
     if not int(opts["max_nuisance_nodes"]) >= 2 or not float(opts["error_model_seconds"]) > 0:
         raise InputError("max_nuisance_nodes must be at least 2 and error_model_seconds positive")
     if opts["normal"] not in ("plane", "triangle"):
