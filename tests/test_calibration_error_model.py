@@ -185,3 +185,14 @@ def test_report_shows_the_error_model_used_and_the_prior():
     rows, header, _ = rep.tables[0]
     assert len(rows) == 1 and rows[0][0] == "shift_X" and "tau used (s)" in header and "prior tau (s)" in header
     assert rows[0][3] == "1.5" and rows[0][5] == "30"
+
+
+@pytest.mark.parametrize("bad", [{"error_model": "guess"}, {"error_model_fit": "sigma"},
+                                 {"max_nuisance_nodes": 1}, {"error_model_seconds": 0.0}])
+def test_error_model_options_are_checked(bad):
+    from lidarcal.calibration.options import _options
+    from lidarcal.errors import InputError
+
+    with pytest.raises(InputError):
+        _options(bad)
+    assert _options({})["error_model"] == "prior"     # opt-in (docs/calibration.md, why)
