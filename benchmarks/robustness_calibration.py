@@ -79,7 +79,8 @@ MATRIX = [
 VARIANTS = {"default": {}, "plain": {"nuisance": False}, "quasi": {"attitude_model": "quasi"},
             "quasi_plain": {"attitude_model": "quasi", "nuisance": False},
             "oracle": {},    # the row's true GNSS/INS error model as prior (oracle_options)
-            "estimate": {"error_model": "estimate", "switch_to_plain": False}}
+            "estimate": {"error_model": "estimate", "switch_to_plain": False},
+            "prior": {"error_model": "prior", "switch_to_plain": True}}   # the defaults before auto
 
 
 def parse_only(text, n):

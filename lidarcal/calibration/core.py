@@ -176,12 +176,11 @@ def calibrate(strips, trajectory, control=None, pairs="auto", params=None, progr
     if opts["nuisance"]:
         guard = _nuisance_diagnostics(sol, strip_nodes, nui_sig, nui_tau, sums.ne, solved, delta, opts, warnings)
         _describe_model(guard["error_model"], model_info, error_model(opts, has_vctrl))
-        if opts["switch_to_plain"]:
-            switched = _switch_to_plain(guard, opts, options, sums.ne, pair_list, delta, warnings, t_start,
-                                        (strips, trajectory), dict(control=control, pairs=pairs, params=params,
-                                                                   progress=progress, cancel=cancel, dask=dask))
-            if switched is not None:
-                return switched
+        again = _act_on_guard(guard, opts, options, sums.ne, pair_list, delta, warnings, t_start,
+                              (strips, trajectory), dict(control=control, pairs=pairs, params=params,
+                                                         progress=progress, cancel=cancel, dask=dask))
+        if again is not None:
+            return again
 
     # step 7: the result
     ne_total = sums.ne
@@ -295,6 +294,52 @@ def _describe_model(seen: dict, model_info, user) -> None:
 
 def _components(seen: dict) -> dict:
     return {k: v for k, v in seen.items() if k != "model"}
+
+
+def _act_on_guard(guard, opts, options, ne, pair_list, delta, warnings, t_start, data_args, call_kw):
+    """What the guard does about a prior model the data reject: with ``error_model='auto'``
+    (default) the calibration is made again with the model estimated from the data
+    (:func:`_estimate_when_rejected`); with ``switch_to_plain`` again without nuisances
+    (:func:`_switch_to_plain`). Returns that result, or None to keep this one."""
+    if opts["error_model"] == "auto":
+        again = _estimate_when_rejected(guard, opts, options, warnings, t_start, data_args, call_kw)
+        if again is not None:
+            return again
+    if opts["switch_to_plain"]:
+        return _switch_to_plain(guard, opts, options, ne, pair_list, delta, warnings, t_start, data_args,
+                                call_kw)
+    return None
+
+
+def _estimate_when_rejected(guard, opts, options, warnings, t_start, data_args, call_kw):
+    """``error_model='auto'`` (docs/calibration.md, *The error model estimated from the data*):
+    the prior GNSS/INS model is kept while the estimated nuisances fit it (every component's
+    variance factor ``x^T Q x / n`` at most ``switch_variance_factor``, 9: three sigmas); where
+    the data reject it, the calibration is made again with the model estimated by REML
+    (``error_model='estimate'``) and says why. Returns that result or None."""
+    comps = _components(guard["error_model"])
+    vf = {k: float(v["variance_factor"]) for k, v in comps.items()}
+    worst = max(vf, key=vf.get) if vf else None
+    limit = float(opts["switch_variance_factor"])
+    model = guard["error_model"].setdefault("model", {"used": "prior"})
+    if worst is None or not vf[worst] > limit:
+        model["reason"] = (f"auto: the nuisances fit the prior model (largest variance factor "
+                           f"{vf.get(worst, 0.0):.1f} <= {limit:g})")
+        return None
+    why = (f"the GNSS/INS prior model does not fit this flight (the estimated {worst} errors have "
+           f"variance factor {vf[worst]:.0f} > {limit:g} under it): calibrated again with the error "
+           "model estimated from the data (error_model='estimate')")
+    log.warning(why)
+    again = dict(options)
+    again.update(error_model="estimate")
+    res = calibrate(*data_args, **call_kw, **again)
+    res.warnings = [why] + res.warnings
+    em = res.estimability.setdefault("error_model", {}).setdefault("model", {})
+    em["reason"] = "auto: " + why + (f"; {em['reason']}" if em.get("reason") else "")
+    em["rejected_prior"] = {"variance_factor": vf}
+    res.options["error_model"] = "auto"
+    res.timings["calibrate_s"] = time.perf_counter() - t_start
+    return res
 
 
 def _switch_to_plain(guard, opts, options, ne, pair_list, delta, warnings, t_start, data_args, call_kw):

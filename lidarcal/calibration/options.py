@@ -52,11 +52,11 @@ DEFAULTS = {
     "vertical_sigma_m": 0.03,    # without it: GNSS vertical error per strip, added to dr/dZ
     "consider_sigma": {"dZ": 0.01, "dr": 0.10},  # a-priori sigmas of parameters held fixed
     "guard_sigma": 1.0,
-    "switch_to_plain": True,     # fall back to nuisance=False where the error model fails (core.py)
+    "switch_to_plain": False,    # fall back to nuisance=False where the error model fails (core.py)
     "switch_sigma": 2.0,         # ... a bias moved by more than this from the plain solution
-    "switch_variance_factor": 9.0,  # ... and the nuisances this far above their prior
+    "switch_variance_factor": 9.0,  # nuisances this far above their prior reject it ('auto'; switch_to_plain)
     "switch_max_sigma": 5.0,     # ... but not when the plain solution is farther than this          # warn where the nuisances move a bias > this many sigma from plain
-    "error_model": "prior",      # 'prior' | 'estimate' (REML from the data, error_model.py; docs)
+    "error_model": "auto",       # 'auto' | 'prior' | 'estimate' (REML from the data, error_model.py; docs)
     "error_model_iteration": 1,  # iteration (0-based) whose normal equations estimate the model
     "error_model_fit": "tau",    # 'tau': correlation times (sigmas: the priors); 'all': sigmas too; 'auto'
     "error_model_seconds": 0.5,  # s, finest node spacing of the estimation layout
@@ -111,9 +111,10 @@ def _options(options: dict) -> dict:
         raise InputError(f"unknown calibration option(s) {unknown}; known: {', '.join(sorted(DEFAULTS))}")
     opts = dict(DEFAULTS)
     opts.update(options)
-    if opts["error_model"] not in ("estimate", "prior"):
-        raise InputError("error_model must be 'estimate' (from the data, the --gnss-*/--ins-* figures "
-                         "as priors) or 'prior' (the figures as they are)")
+    if opts["error_model"] not in ("auto", "estimate", "prior"):
+        raise InputError("error_model must be 'auto' (the --gnss-*/--ins-* figures unless the data reject "
+                         "them, then estimated), 'estimate' (from the data, the figures as priors) or "
+                         "'prior' (the figures as they are)")
     if opts["error_model_fit"] not in ("tau", "all", "auto"):
         raise InputError("error_model_fit must be 'tau' (correlation times), 'all' (sigmas too) or 'auto'")
     if not int(opts["max_nuisance_nodes"]) >= 2 or not float(opts["error_model_seconds"]) > 0:
