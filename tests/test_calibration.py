@@ -719,14 +719,40 @@ def test_switch_to_plain_where_the_error_model_does_not_fit():
     for i, s in enumerate(strips):
         s.xyz[:, 1] += 0.12 * (1 if i % 2 else -1) * np.cos(s.gps_time / 0.7)
     res = calibrate(strips, traj, iterations=4, max_tiles_per_pair=12, switch_variance_factor=0.0,
-                    switch_sigma=0.0, switch_max_sigma=1e9, switch_to_plain=True)
+                    switch_sigma=0.0, switch_max_sigma=1e9, switch_to_plain=True, error_model="prior")
     assert "switched_from_nuisance" in res.estimability
     assert res.options["nuisance"] is False and not res.trajectory_errors
     assert res.warnings[0].startswith("the GNSS/INS error model does not fit this flight")
-    res2 = calibrate(strips, traj, iterations=4, max_tiles_per_pair=12, switch_to_plain=False)
+    res2 = calibrate(strips, traj, iterations=4, max_tiles_per_pair=12, switch_to_plain=False,
+                     error_model="prior")
     assert "switched_from_nuisance" not in res2.estimability and res2.trajectory_errors
     far = max(abs(v["shift_sigma"]) for v in res2.estimability["plain_solution"].values())
     res3 = calibrate(strips, traj, iterations=4, max_tiles_per_pair=12, switch_variance_factor=0.0,
-                     switch_sigma=0.0, switch_max_sigma=0.5 * far, switch_to_plain=True)  # too far: kept
+                     switch_sigma=0.0, switch_max_sigma=0.5 * far, switch_to_plain=True,
+                     error_model="prior")  # too far: kept
     assert "switched_from_nuisance" not in res3.estimability and res3.trajectory_errors
     assert any("the nuisance solution is kept" in w for w in res3.warnings)
+
+
+def test_auto_error_model_keeps_a_fitting_prior_and_estimates_a_rejected_one():
+    """``error_model='auto'`` (the default): on strips whose errors fit the prior the prior is
+    used and the result says so; with fast along-track errors of 12 cm (a period of 4.4 s,
+    far above the 2 cm / 30 s prior; the threshold lowered to 4 here: the 3 s nodes follow
+    such errors only in part) the calibration is made again with
+    the model estimated from the data, whose position correlation time is then short."""
+    from lidarcal.calibration import calibrate
+
+    strips, traj, _, _ = block(strip_errors=False, seed=5)
+    fit = calibrate(strips, traj, iterations=4, max_tiles_per_pair=12)
+    model = fit.estimability["error_model"]["model"]
+    assert model["used"] == "prior" and model["reason"].startswith("auto: the nuisances fit")
+    for i, s in enumerate(strips):
+        s.xyz[:, 1] += 0.12 * (1 if i % 2 else -1) * np.cos(s.gps_time / 0.7)
+    assert max(v["variance_factor"] for k, v in fit.estimability["error_model"].items() if k != "model") < 4
+    res = calibrate(strips, traj, iterations=4, max_tiles_per_pair=12, switch_variance_factor=4.0)
+    model = res.estimability["error_model"]["model"]
+    assert model["used"] == "estimate", model
+    assert model["reason"].startswith("auto: the GNSS/INS prior model does not fit")
+    assert res.warnings[0].startswith("the GNSS/INS prior model does not fit this flight")
+    assert res.options["error_model"] == "auto"
+    assert res.estimability["error_model"]["shift_Y"]["tau_s"] < 10.0
