@@ -38,6 +38,37 @@ def gauss_markov_precision(n_nodes: int, step: float, sigma: float, tau: float) 
     return Q
 
 
+def gauss_markov_chain_precision(times, sigma: float, tau: float) -> np.ndarray:
+    """Precision matrix of a stationary first-order Gauss-Markov process (``sigma``, ``tau``)
+    sampled at arbitrary, possibly irregular ``times`` (any order): the exact prior of one error
+    series through the whole flight (docs/calibration.md, *Strip adjustment*).
+
+    In time order, ``x_{k+1} = rho_k x_k + w_k`` with ``rho_k = exp(-dt_k / tau)`` and
+    ``w_k ~ N(0, sigma^2 (1 - rho_k^2))``, so the precision is tridiagonal in time order and its
+    inverse is ``sigma^2 exp(-|t_i - t_j| / tau)``; a turn between two strips is one long step.
+    Returned in the order of ``times``. Times closer than 1 ms are kept 1 ms apart (a
+    repeated time would make the process degenerate)."""
+    t = np.asarray(times, float).reshape(-1)
+    n = t.size
+    Q = np.zeros((n, n))
+    if n == 0:
+        return Q
+    order = np.argsort(t, kind="stable")
+    ts = t[order]
+    dt = np.maximum(np.diff(ts), 1e-3)
+    rho = np.exp(-dt / float(tau))
+    c = 1.0 / (1.0 - rho ** 2)                 # inverse innovation variance / sigma^-2
+    d = np.ones(n)
+    d[:-1] += c * rho ** 2                     # x_k enters the next step's innovation
+    d[1:] += c - 1.0                            # and its own (first node: its marginal)
+    Qs = np.diag(d)
+    i = np.arange(n - 1)
+    Qs[i, i + 1] = Qs[i + 1, i] = -c * rho
+    Qs /= float(sigma) ** 2
+    Q[np.ix_(order, order)] = Qs
+    return Q
+
+
 def nuisance_layout(data, node_dt: float) -> Tuple[List[tuple], int]:
     """Nodes of every strip's error series, at most ``node_dt`` s apart (0: one node per strip).
 

@@ -1,0 +1,245 @@
+"""Strip adjustment of the same flight: the GNSS/INS trajectory errors of every strip estimated
+with the biases held at their calibrated values (``apply --trajectory-errors``;
+docs/calibration.md, *Strip adjustment*).
+
+The calibration's nuisances (:mod:`lidarcal.calibration.nuisance`) are estimated on the sparse
+sample of the calibration, with the strips' error series independent of each other and (with
+control) no vertical series. Here the biases are known, so the only unknowns are the six error
+series of every strip (ground shift E, N, U; pitch, roll, heading acting through the dw, dphi,
+dk columns of Habib Eq. 8, or of the full attitude when the calibration used it), sampled at
+nodes and interpolated linearly in time. Observations: the point-to-patch normal distances of
+every overlapping strip pair on the *corrected* points (Habib Eq. 11 with the biases removed,
+Section 2.3.1) on a denser sample than the calibration's, and the control points against every
+strip (Habib Eq. 12), which fix the vertical mean error that strip differences cannot see.
+Prior: one first-order Gauss-Markov chain per component through the whole flight in time
+order (:func:`lidarcal.calibration.nuisance.gauss_markov_chain_precision`: consecutive strips a
+turn apart share most of a long-correlated error). The posterior mean (Tukey-reweighted) is
+returned as the ``trajectory_errors`` entries of ``calibration.json`` (same layout as before).
+"""
+from __future__ import annotations
+
+from typing import List, Optional, Sequence
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from ..biasmodel import design_blocks
+from ..correspondence import overlap_fraction, point_to_patch
+from ..robust import robust_scale, tukey_weights
+from .nuisance import NUISANCE_NAMES, gauss_markov_chain_precision, gauss_markov_precision
+
+_ATT = (3, 4, 5)   # design columns dw, dphi, dk: an INS attitude error acts like them
+
+
+def error_model_of(result, keep_vertical: bool = True):
+    """The six a-priori sigmas (m, rad) and correlation times (s) of the error series: the
+    calibration's error model (``estimability.error_model`` when it holds an estimate, else the
+    options ``position_*`` / ``attitude_*``). Decision: the vertical series is always estimated
+    here (``keep_vertical``), the control fixes its mean."""
+    opts = result.options or {}
+    pos = np.asarray(opts.get("position_sigma_m", (0.02, 0.02, 0.03)), float).copy()
+    att = np.radians(np.asarray(opts.get("attitude_sigma_deg", (0.0025, 0.0025, 0.005)), float))
+    sig = np.concatenate([pos, [att[1], att[0], att[2]]])
+    taus = np.array([float(opts.get("position_tau_s", 30.0))] * 3 + [float(opts.get("attitude_tau_s", 60.0))] * 3)
+    seen = (result.estimability or {}).get("error_model") or {}
+    for c, name in enumerate(NUISANCE_NAMES):
+        e = seen.get(name) or {}
+        if e.get("estimated_sigma") and e.get("estimated_tau_s"):      # a data-driven model
+            unit = 1.0 if c < 3 else np.pi / (180.0 * 3600.0)
+            sig[c] = float(e["estimated_sigma"]) * unit
+            taus[c] = float(e["estimated_tau_s"])
+    if keep_vertical and not sig[2] > 0:
+        sig[2] = float(opts.get("vertical_sigma_m", 0.03)) or 0.03
+    return sig, taus
+
+
+class _Nodes:
+    """Nodes of every strip's series: strip ``i`` owns ``k[i]`` nodes from ``first[i]``,
+    ``step[i]`` s apart from ``t0[i]``."""
+
+    def __init__(self, times: Sequence[np.ndarray], node_dt: float):
+        self.first, self.k, self.t0, self.step = [], [], [], []
+        n = 0
+        for t in times:
+            t0 = float(np.min(t)) if t.size else 0.0
+            span = float(np.max(t)) - t0 if t.size else 0.0
+            k = max(2, int(np.ceil(span / node_dt)) + 1) if node_dt > 0 and span > 0 else 1
+            self.first.append(n)
+            self.k.append(k)
+            self.t0.append(t0)
+            self.step.append(span / (k - 1) if k > 1 else 0.0)
+            n += k
+        self.n = n
+
+    def times(self) -> np.ndarray:
+        return np.concatenate([t0 + st * np.arange(k) for t0, st, k in zip(self.t0, self.step, self.k)])
+
+    def weights(self, i: int, t: np.ndarray):
+        """Global node before each time, after it, and the weight of the later one."""
+        k, st = self.k[i], self.step[i]
+        if k == 1:
+            j = np.zeros(t.size, np.int64)
+            return j + self.first[i], j + self.first[i], np.zeros(t.size)
+        f = np.clip((t - self.t0[i]) / st, 0.0, k - 1.0)
+        j = np.minimum(np.floor(f).astype(np.int64), k - 2)
+        return self.first[i] + j, self.first[i] + j + 1, f - j
+
+
+def prior_precision(nodes: _Nodes, sig, taus, chain: bool = True) -> sp.csr_matrix:
+    """Prior precision of all 6 x n nodes (column ``6 node + c``): per component one GM chain
+    through the whole flight in time order (``chain``) or one per strip (strips independent,
+    as the calibration's nuisances)."""
+    rows, cols, vals = [], [], []
+    tt = nodes.times()
+    for c in range(6):
+        if chain:
+            blocks = [(np.arange(nodes.n), gauss_markov_chain_precision(tt, sig[c], taus[c]))]
+        else:
+            blocks = [(o + np.arange(k), gauss_markov_precision(k, st, sig[c], taus[c]))
+                      for o, k, st in zip(nodes.first, nodes.k, nodes.step)]
+        for ix, Qc in blocks:
+            r, q = np.nonzero(Qc)
+            rows.append(6 * ix[r] + c)
+            cols.append(6 * ix[q] + c)
+            vals.append(Qc[r, q])
+    n = 6 * nodes.n
+    return sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n))
+
+
+def _columns(nodes: _Nodes, i: int, t, normal, A, sign: float) -> sp.csr_matrix:
+    """Design rows of observations on strip ``i``: per node six columns (the normal for the
+    shift; ``A^T n`` of dw, dphi, dk for pitch, roll, heading), interpolated linearly in time."""
+    eff = np.column_stack([normal, np.einsum("nij,ni->nj", A[:, :, list(_ATT)], normal)]) * sign
+    j0, j1, f = nodes.weights(i, t)
+    r = np.repeat(np.arange(t.size), 6)
+    c = np.arange(6)
+    shape = (t.size, 6 * nodes.n)
+    m0 = sp.csr_matrix(((eff * (1.0 - f)[:, None]).ravel(), (r, (6 * j0[:, None] + c).ravel())), shape=shape)
+    m1 = sp.csr_matrix(((eff * f[:, None]).ravel(), (r, (6 * j1[:, None] + c).ravel())), shape=shape)
+    return m0 + m1
+
+
+def _search(opts):
+    keys = ("max_distance", "max_edge", "normal", "k_plane", "max_roughness", "tilt_snr")
+    defaults = dict(max_distance=1.5, max_edge=6.0, normal="plane", k_plane=8, max_roughness=0.2, tilt_snr=3.0)
+    return {k: opts.get(k, defaults[k]) for k in keys}
+
+
+def _eligible(strip, opts) -> np.ndarray:
+    """Last returns not in ``exclude_classes`` (docs/calibration.md, *Decisions*)."""
+    keep = np.ones(strip.n, bool)
+    d = strip.dims
+    if opts.get("last_returns", True) and "return_number" in d and "number_of_returns" in d:
+        keep &= np.asarray(d["return_number"]) >= np.asarray(d["number_of_returns"])
+    excl = opts.get("exclude_classes", (4, 5, 7, 18))
+    if excl and "classification" in d:
+        keep &= ~np.isin(np.asarray(d["classification"]), list(excl))
+    if keep.sum() < 0.05 * strip.n:
+        keep[:] = True
+    return np.flatnonzero(keep)
+
+
+def _observations(corrected, times, elig, nodes, control, opts, points_per_pair, rng):
+    """Design rows (sparse), normal distances and control flags of the corrected strips' pairs
+    (both strips in turn as S1, Habib Eq. 11) and of the control points (Habib Eq. 12)."""
+    from ..correspondence import TileSurface
+
+    so = _search(opts)
+    n = len(corrected)
+    surf = [corrected[i][0][elig[i]] for i in range(n)]
+    caches = [None] * n
+
+    def cache(i):
+        if caches[i] is None:
+            caches[i] = TileSurface(surf[i])
+        return caches[i]
+
+    def rows(pts, b):
+        c = cache(b)
+        if not c.ok:
+            return None
+        cor = point_to_patch(pts, surf[b], tin=c.tin, tree=c.tree, **so)
+        return cor if cor.n else None
+
+    blocks, ls, flags = [], [], []
+    min_ov = float(opts.get("min_overlap", 0.05))
+    for a in range(n):
+        for b in range(a + 1, n):
+            if overlap_fraction(surf[a][:, :2], surf[b][:, :2]) < min_ov:
+                continue
+            for s1, s2 in ((a, b), (b, a)):
+                cand = np.arange(surf[s1].shape[0])
+                take = min(cand.size, points_per_pair // 2)
+                pick = np.sort(rng.choice(cand, take, replace=False))
+                cor = rows(surf[s1][pick], s2)
+                if cor is None:
+                    continue
+                ia, ib = elig[s1][pick[cor.idx_a]], elig[s2][cor.idx_b]
+                A1 = design_blocks(corrected[s1][1], ia)
+                A2 = design_blocks(corrected[s2][1], ib)
+                blocks.append(_columns(nodes, s1, times[s1][ia], cor.normal, A1, 1.0)
+                              + _columns(nodes, s2, times[s2][ib], cor.normal, A2, -1.0))
+                ls.append(cor.distance)
+                flags.append(np.zeros(cor.n, bool))
+    if control is not None and len(control):
+        cxyz = np.asarray(control.xyz, float)
+        for i in range(n):
+            cor = rows(cxyz, i)
+            if cor is None:
+                continue
+            ib = elig[i][cor.idx_b]
+            Ab = design_blocks(corrected[i][1], ib)
+            blocks.append(_columns(nodes, i, times[i][ib], cor.normal, Ab, -1.0))
+            ls.append(cor.distance)        # normal . (control - anchor) = -normal . E_strip
+            flags.append(np.ones(cor.n, bool))
+    if not ls:
+        return None, None, None
+    return sp.vstack(blocks, format="csr"), np.concatenate(ls), np.concatenate(flags)
+
+
+def adjust_strips(strips, trajectory, result, control=None, *, node_seconds: Optional[float] = None,
+                  points_per_pair: int = 40_000, chain: bool = True, iterations: int = 3,
+                  seed: int = 0, corrected=None) -> List[dict]:
+    """The strip adjustment (module docstring): returns per strip a ``trajectory_errors`` entry
+    ``{strip, t0, step, nodes, names, values}`` (values (nodes, 6): shift E, N, U in m; pitch,
+    roll, heading in rad), readable by :func:`lidarcal.calibration.apply.trajectory_error_at`.
+
+    ``corrected``: optional per strip ``(xyz_corrected, geometry)`` with the biases applied
+    (computed with :func:`lidarcal.calibration.apply.apply_calibration` otherwise).
+    """
+    from .apply import apply_calibration
+
+    opts = dict(result.options or {})
+    node_dt = float(opts.get("nuisance_seconds", 3.0) if node_seconds is None else node_seconds)
+    rng = np.random.default_rng(seed)
+    names = [s.name or f"strip{i + 1}" for i, s in enumerate(strips)]
+    if corrected is None:
+        corrected = []
+        for s in strips:
+            xyz, _, g = apply_calibration(s, trajectory, result, return_geometry=True)
+            corrected.append((xyz, g))
+    times = [s.require_time() for s in strips]
+    nodes = _Nodes(times, node_dt)
+    elig = [_eligible(s, opts) for s in strips]
+    A, l, is_ctrl = _observations(corrected, times, elig, nodes, control, opts, points_per_pair, rng)
+    if A is None:
+        return []
+    sig, taus = error_model_of(result)
+    Q = prior_precision(nodes, sig, taus, chain=chain)
+    x = np.zeros(A.shape[1])
+    sc = float(opts.get("sigma_control", 0.03))
+    strip_rows = ~is_ctrl
+    for it in range(max(1, int(iterations))):
+        r = l - A @ x
+        scale = max(robust_scale(r[strip_rows]), 0.005) if strip_rows.any() else 0.03
+        w = np.where(is_ctrl, 1.0 / (sc ** 2 + scale ** 2 / 2.0), 1.0 / scale ** 2)
+        if it > 0 and strip_rows.any():
+            w = w * np.where(is_ctrl, 1.0, tukey_weights(r - np.median(r[strip_rows]), scale))
+        N = (A.T @ sp.diags(w) @ A + Q).tocsc()
+        x = spla.spsolve(N, A.T @ (w * l))
+    v = x.reshape(nodes.n, 6)
+    return [{"strip": names[i], "t0": float(nodes.t0[i]), "step": float(nodes.step[i]),
+             "nodes": int(nodes.k[i]), "names": list(NUISANCE_NAMES),
+             "values": v[nodes.first[i]:nodes.first[i] + nodes.k[i]].tolist(), "method": "strip_adjustment"}
+            for i in range(len(strips))]
