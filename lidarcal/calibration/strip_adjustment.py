@@ -200,7 +200,7 @@ def _observations(corrected, times, elig, nodes, control, opts, points_per_pair,
 
 def adjust_strips(strips, trajectory, result, control=None, *, node_seconds: Optional[float] = None,
                   points_per_pair: int = 40_000, chain: bool = True, iterations: int = 3,
-                  seed: int = 0, corrected=None) -> List[dict]:
+                  seed: int = 0, corrected=None, obs_factor: float = 1.0) -> List[dict]:
     """The strip adjustment (module docstring): returns per strip a ``trajectory_errors`` entry
     ``{strip, t0, step, nodes, names, values}`` (values (nodes, 6): shift E, N, U in m; pitch,
     roll, heading in rad), readable by :func:`lidarcal.calibration.apply.trajectory_error_at`.
@@ -233,7 +233,7 @@ def adjust_strips(strips, trajectory, result, control=None, *, node_seconds: Opt
     for it in range(max(1, int(iterations))):
         r = l - A @ x
         scale = max(robust_scale(r[strip_rows]), 0.005) if strip_rows.any() else 0.03
-        w = np.where(is_ctrl, 1.0 / (sc ** 2 + scale ** 2 / 2.0), 1.0 / scale ** 2)
+        w = np.where(is_ctrl, 1.0 / (sc ** 2 + scale ** 2 / 2.0), 1.0 / (obs_factor * scale ** 2))
         if it > 0 and strip_rows.any():
             w = w * np.where(is_ctrl, 1.0, tukey_weights(r - np.median(r[strip_rows]), scale))
         N = (A.T @ sp.diags(w) @ A + Q).tocsc()
