@@ -162,7 +162,7 @@ def _observations(corrected, times, elig, nodes, control, opts, points_per_pair,
         cor = point_to_patch(pts, surf[b], tin=c.tin, tree=c.tree, **so)
         return cor if cor.n else None
 
-    blocks, ls, flags = [], [], []
+    blocks, ls, flags, gb = [], [], [], []
     min_ov = float(opts.get("min_overlap", 0.05))
     for a in range(n):
         for b in range(a + 1, n):
@@ -180,6 +180,7 @@ def _observations(corrected, times, elig, nodes, control, opts, points_per_pair,
                 A2 = design_blocks(corrected[s2][1], ib)
                 blocks.append(_columns(nodes, s1, times[s1][ia], cor.normal, A1, 1.0)
                               + _columns(nodes, s2, times[s2][ib], cor.normal, A2, -1.0))
+                gb.append(np.einsum("nij,ni->nj", A1 - A2, cor.normal))       # Habib Eq. 11
                 ls.append(cor.distance)
                 flags.append(np.zeros(cor.n, bool))
     if control is not None and len(control):
@@ -191,16 +192,53 @@ def _observations(corrected, times, elig, nodes, control, opts, points_per_pair,
             ib = elig[i][cor.idx_b]
             Ab = design_blocks(corrected[i][1], ib)
             blocks.append(_columns(nodes, i, times[i][ib], cor.normal, Ab, -1.0))
+            gb.append(-np.einsum("nij,ni->nj", Ab, cor.normal))               # Habib Eq. 12
             ls.append(cor.distance)        # normal . (control - anchor) = -normal . E_strip
             flags.append(np.ones(cor.n, bool))
     if not ls:
-        return None, None, None
-    return sp.vstack(blocks, format="csr"), np.concatenate(ls), np.concatenate(flags)
+        return None, None, None, None
+    return sp.vstack(blocks, format="csr"), np.concatenate(ls), np.concatenate(flags), np.concatenate(gb)
+
+
+def _refinable(result) -> np.ndarray:
+    """Indices of the solved biases a per-strip shift and attitude series can carry: the lever
+    arm dX, dY, dZ (a shift per strip) and the boresight dw, dphi, dk (the attitude columns),
+    with a positive definite covariance block."""
+    cov = np.asarray(result.covariance, float)
+    status = result.status or {}
+    from ..biasmodel import PARAM_NAMES
+
+    idx = np.array([j for j in range(6) if status.get(PARAM_NAMES[j]) == "estimated" and cov[j, j] > 0],
+                   np.int64)
+    if idx.size:
+        try:
+            np.linalg.cholesky(cov[np.ix_(idx, idx)])
+        except np.linalg.LinAlgError:
+            return np.zeros(0, np.int64)
+    return idx
+
+
+def _refinement_series(r, ref, corrected, nodes) -> np.ndarray:
+    """The bias refinement ``r`` (of the biases ``ref``) as every strip's series: boresight
+    refinements add to the attitude errors (the same columns), lever-arm refinements to the
+    shift through the strip's mean lever-arm partials (the body-to-map rotation)."""
+    out = np.zeros((nodes.n, 6))
+    full = np.zeros(6)
+    full[ref] = r
+    for i, (_, g) in enumerate(corrected):
+        n = g.x.shape[0]
+        sub = np.arange(0, n, max(1, n // 2000))
+        Al = design_blocks(g, sub)[:, :, 0:3].mean(axis=0)
+        o, k = nodes.first[i], nodes.k[i]
+        out[o:o + k, 0:3] += Al @ full[0:3]
+        out[o:o + k, 3:6] += full[3:6]
+    return out
 
 
 def adjust_strips(strips, trajectory, result, control=None, *, node_seconds: Optional[float] = None,
                   points_per_pair: int = 40_000, chain: bool = True, iterations: int = 3,
-                  seed: int = 0, corrected=None, obs_factor: float = 1.0) -> List[dict]:
+                  seed: int = 0, corrected=None, obs_factor: float = 1.0,
+                  refine_biases: bool = True) -> List[dict]:
     """The strip adjustment (module docstring): returns per strip a ``trajectory_errors`` entry
     ``{strip, t0, step, nodes, names, values}`` (values (nodes, 6): shift E, N, U in m; pitch,
     roll, heading in rad), readable by :func:`lidarcal.calibration.apply.trajectory_error_at`.
@@ -222,11 +260,18 @@ def adjust_strips(strips, trajectory, result, control=None, *, node_seconds: Opt
     times = [s.require_time() for s in strips]
     nodes = _Nodes(times, node_dt)
     elig = [_eligible(s, opts) for s in strips]
-    A, l, is_ctrl = _observations(corrected, times, elig, nodes, control, opts, points_per_pair, rng)
+    A, l, is_ctrl, G = _observations(corrected, times, elig, nodes, control, opts, points_per_pair, rng)
     if A is None:
         return []
     sig, taus = error_model_of(result)
     Q = prior_precision(nodes, sig, taus, chain=chain)
+    ref = _refinable(result) if refine_biases else np.zeros(0, np.int64)
+    if ref.size:
+        # the calibrated biases are known to their covariance, not exactly: a common refinement
+        # of the representable ones (lever arm, boresight) with that covariance as its prior
+        A = sp.hstack([A, sp.csr_matrix(G[:, ref])], format="csr")
+        Qr = np.linalg.inv(np.asarray(result.covariance, float)[np.ix_(ref, ref)])
+        Q = sp.block_diag([Q, sp.csr_matrix(Qr)], format="csr")
     x = np.zeros(A.shape[1])
     sc = float(opts.get("sigma_control", 0.03))
     strip_rows = ~is_ctrl
@@ -238,7 +283,9 @@ def adjust_strips(strips, trajectory, result, control=None, *, node_seconds: Opt
             w = w * np.where(is_ctrl, 1.0, tukey_weights(r - np.median(r[strip_rows]), scale))
         N = (A.T @ sp.diags(w) @ A + Q).tocsc()
         x = spla.spsolve(N, A.T @ (w * l))
-    v = x.reshape(nodes.n, 6)
+    v = x[:6 * nodes.n].reshape(nodes.n, 6).copy()
+    if ref.size:
+        v += _refinement_series(x[6 * nodes.n:], ref, corrected, nodes)
     return [{"strip": names[i], "t0": float(nodes.t0[i]), "step": float(nodes.step[i]),
              "nodes": int(nodes.k[i]), "names": list(NUISANCE_NAMES),
              "values": v[nodes.first[i]:nodes.first[i] + nodes.k[i]].tolist(), "method": "strip_adjustment"}
