@@ -17,6 +17,7 @@ from .attitude import choose_model
 from .nuisance import error_model, estimated_error_model, nuisance_layout, nuisance_prior
 from .options import _options, _select_params
 from .result import CalibrationResult
+from .strip_adjustment import with_strip_adjustment
 from .steps import (Workspace, check_sums, choose_parameters, control_summary, correlation_warnings,
                     final_covariance, iteration_sums, nuisance_guard, pair_summaries,
                     plan_pairs_and_tiles, strip_geometry, structural_rules, trajectory_error_entries)
@@ -163,11 +164,12 @@ def calibrate(strips, trajectory, control=None, pairs="auto", params=None, progr
     ne_total = sums.ne
     pairs_out = pair_summaries(pair_list, data, first_groups, ne_total, first_stats, delta)
     control_out = control_summary(sums.ctrl_info, first_groups, ne_total, delta) if has_vctrl else None
-    return build_result(delta, sol, est, solved, forced, opts, pairs, names, strips, data, control,
-                        strip_nodes, n_node, pairs_out, control_out, warnings, it, converged, history,
-                        {"kind": model_kind, "reason": model_reason}, guard,
-                        {"calibrate_s": time.perf_counter() - t_start, "pairs_and_tiles_s": t_pairs,
-                         "geometry_s": t_geom, "iterations_s": t_iter})
+    res = build_result(delta, sol, est, solved, forced, opts, pairs, names, strips, data, control,
+                       strip_nodes, n_node, pairs_out, control_out, warnings, it, converged, history,
+                       {"kind": model_kind, "reason": model_reason}, guard,
+                       {"calibrate_s": time.perf_counter() - t_start, "pairs_and_tiles_s": t_pairs,
+                        "geometry_s": t_geom, "iterations_s": t_iter})
+    return with_strip_adjustment(res, strips, trajectory, control, opts)   # trajectory_errors
 
 
 def _nuisance_diagnostics(sol, strip_nodes, nui_sig, nui_tau, ne, solved, delta, opts, warnings) -> dict:

@@ -25,6 +25,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from ..biasmodel import design_blocks
+from ..errors import InputError
 from ..correspondence import overlap_fraction, point_to_patch
 from ..robust import robust_scale, tukey_weights
 from .nuisance import NUISANCE_NAMES, gauss_markov_chain_precision, gauss_markov_precision
@@ -235,10 +236,33 @@ def _refinement_series(r, ref, corrected, nodes) -> np.ndarray:
     return out
 
 
+def _prepare(strips, trajectory, result, opts, surface_points, rng):
+    """Per strip: its eligible points (last returns, not vegetation; at most ``surface_points``,
+    a seeded random sample) corrected with the calibrated biases as ``apply`` corrects them
+    (Habib Eq. 13 with the calibration's bias model), their geometry and GPS times."""
+    from ..biasmodel import correction
+    from .apply import model_of
+    from .attitude import geometry
+
+    kind = model_of(result)
+    dt = float(opts.get("dt", 0.5))
+    corrected, times, elig = [], [], []
+    for s in strips:
+        idx = _eligible(s, opts)
+        if idx.size > surface_points:
+            idx = np.sort(rng.choice(idx, int(surface_points), replace=False))
+        t = s.require_time()[idx]
+        g = geometry(kind, s.xyz[idx], t, trajectory, dt=dt)
+        corrected.append((s.xyz[idx] - correction(g, result.delta), g))
+        times.append(t)
+        elig.append(np.arange(idx.size))
+    return corrected, times, elig
+
+
 def adjust_strips(strips, trajectory, result, control=None, *, node_seconds: Optional[float] = None,
                   points_per_pair: int = 40_000, chain: bool = True, iterations: int = 3,
-                  seed: int = 0, corrected=None, obs_factor: float = 1.0,
-                  refine_biases: bool = True) -> List[dict]:
+                  seed: int = 0, corrected=None, obs_factor: float = 1.0, info: Optional[dict] = None,
+                  refine_biases: bool = True, surface_points: int = 150_000) -> List[dict]:
     """The strip adjustment (module docstring): returns per strip a ``trajectory_errors`` entry
     ``{strip, t0, step, nodes, names, values}`` (values (nodes, 6): shift E, N, U in m; pitch,
     roll, heading in rad), readable by :func:`lidarcal.calibration.apply.trajectory_error_at`.
@@ -246,20 +270,17 @@ def adjust_strips(strips, trajectory, result, control=None, *, node_seconds: Opt
     ``corrected``: optional per strip ``(xyz_corrected, geometry)`` with the biases applied
     (computed with :func:`lidarcal.calibration.apply.apply_calibration` otherwise).
     """
-    from .apply import apply_calibration
-
     opts = dict(result.options or {})
-    node_dt = float(opts.get("nuisance_seconds", 3.0) if node_seconds is None else node_seconds)
+    node_dt = float(opts.get("strip_adjustment_seconds", 1.0) or 1.0) if node_seconds is None else float(node_seconds)
     rng = np.random.default_rng(seed)
     names = [s.name or f"strip{i + 1}" for i, s in enumerate(strips)]
     if corrected is None:
-        corrected = []
-        for s in strips:
-            xyz, _, g = apply_calibration(s, trajectory, result, return_geometry=True)
-            corrected.append((xyz, g))
-    times = [s.require_time() for s in strips]
-    nodes = _Nodes(times, node_dt)
-    elig = [_eligible(s, opts) for s in strips]
+        corrected, times, elig = _prepare(strips, trajectory, result, opts, surface_points, rng)
+    else:
+        times = [s.require_time() for s in strips]
+        elig = [_eligible(s, opts) for s in strips]
+    # the nodes span every strip's whole flight time (all points, not only the sample)
+    nodes = _Nodes([np.array([s.require_time().min(), s.require_time().max()]) for s in strips], node_dt)
     A, l, is_ctrl, G = _observations(corrected, times, elig, nodes, control, opts, points_per_pair, rng)
     if A is None:
         return []
@@ -283,6 +304,13 @@ def adjust_strips(strips, trajectory, result, control=None, *, node_seconds: Opt
             w = w * np.where(is_ctrl, 1.0, tukey_weights(r - np.median(r[strip_rows]), scale))
         N = (A.T @ sp.diags(w) @ A + Q).tocsc()
         x = spla.spsolve(N, A.T @ (w * l))
+    if info is not None:
+        from ..biasmodel import PARAM_NAMES
+
+        info.update({"observations": int((~is_ctrl).sum()), "control_observations": int(is_ctrl.sum()),
+                     "node_seconds": node_dt, "nodes": [int(k) for k in nodes.k], "scale_m": float(scale),
+                     "prior": "one Gauss-Markov chain through the flight" if chain else "independent strips",
+                     "bias_refinement": {PARAM_NAMES[j]: float(v) for j, v in zip(ref, x[6 * nodes.n:])}})
     v = x[:6 * nodes.n].reshape(nodes.n, 6).copy()
     if ref.size:
         v += _refinement_series(x[6 * nodes.n:], ref, corrected, nodes)
@@ -290,3 +318,40 @@ def adjust_strips(strips, trajectory, result, control=None, *, node_seconds: Opt
              "nodes": int(nodes.k[i]), "names": list(NUISANCE_NAMES),
              "values": v[nodes.first[i]:nodes.first[i] + nodes.k[i]].tolist(), "method": "strip_adjustment"}
             for i in range(len(strips))]
+
+
+def with_strip_adjustment(result, strips, trajectory, control, opts: dict):
+    """``calibrate``'s last step: replace the calibration's nuisance series in
+    ``result.trajectory_errors`` by the strip adjustment's (:func:`adjust_strips`, node spacing
+    ``strip_adjustment_seconds``; 0 keeps the nuisances). Decision: only when the calibration
+    modelled the trajectory errors (``nuisance=True``; without them, e.g. after the acting guard
+    switched to the plain solution for short-correlated errors, there is nothing to carry).
+    ``estimability.strip_adjustment`` says what was done; ``timings.strip_adjustment_s``."""
+    import logging
+    import time
+
+    sec = opts.get("strip_adjustment_seconds", 0.0)
+    try:
+        sec = float(sec or 0.0)
+    except (TypeError, ValueError):
+        sec = -1.0
+    if not (np.isfinite(sec) and sec >= 0):
+        raise InputError(f"option strip_adjustment_seconds must be a number of seconds >= 0 (0: off), "
+                         f"got {opts.get('strip_adjustment_seconds')!r}")
+    if sec == 0 or not opts.get("nuisance") or not result.trajectory_errors:
+        return result
+    t0 = time.perf_counter()
+    info: dict = {}
+    try:
+        entries = adjust_strips(strips, trajectory, result, control, node_seconds=sec,
+                                seed=int(opts.get("seed", 0)), info=info)
+    except (np.linalg.LinAlgError, ValueError, RuntimeError) as exc:     # keep the nuisances
+        msg = f"strip adjustment failed ({exc}); trajectory_errors hold the calibration's nuisances"
+        logging.getLogger(__name__).warning(msg)
+        result.warnings.append(msg)
+        return result
+    if len(entries) == len(result.trajectory_errors):
+        result.trajectory_errors = entries
+        result.estimability["strip_adjustment"] = info
+    result.timings["strip_adjustment_s"] = round(time.perf_counter() - t0, 2)
+    return result
