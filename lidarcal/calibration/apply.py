@@ -89,9 +89,11 @@ def apply_calibration(strip, trajectory, result: CalibrationResult, dt: Optional
     GIL; the result does not depend on either).
 
     ``trajectory_errors``: also remove the GNSS/INS errors the calibration estimated for this
-    strip (its nuisance parameters, :func:`trajectory_error_at`): a ground shift plus the
-    attitude errors through the boresight columns of Eq. 8, i.e. the strip adjustment of the
-    same model. Decision: off by default, because these are estimates of one flight's errors
+    strip (``trajectory_errors`` of calibration.json, :func:`trajectory_error_at`: the strip
+    adjustment of :mod:`lidarcal.calibration.strip_adjustment`, or the nuisance parameters in
+    files written before it or with ``strip_adjustment_seconds=0``): a ground shift plus the
+    attitude errors through the boresight columns of Eq. 8 (docs/calibration.md, *Strip
+    adjustment*). Decision: off by default, because these are estimates of one flight's errors
     (valid for the strips calibrated, not for other flights) and only their strip-to-strip
     differences are well determined. The strip is not modified. Raises
     :class:`lidarcal.errors.TimeSpanError` when the trajectory does not cover the points or
