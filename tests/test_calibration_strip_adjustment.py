@@ -110,3 +110,30 @@ def test_strip_adjustment_control_fixes_the_vertical_common_mode():
         est = np.array([trajectory_error_at(res, s.require_time()).mean(axis=0) for s in strips])
         off.append(abs(est[:, 2].mean() - errs[:, 2].mean()))
     assert off[0] < 0.006 and off[1] > 2 * off[0], off
+
+
+def test_calibrate_stores_the_strip_adjustment_and_keeps_the_biases():
+    """``calibrate``'s last step (:func:`with_strip_adjustment`) replaces the nuisance series in
+    ``trajectory_errors`` by the strip adjustment's and says so, without touching the biases;
+    ``strip_adjustment_seconds=0`` keeps the nuisances; a bad value is refused."""
+    import copy
+
+    from lidarcal.calibration import calibrate
+    from lidarcal.calibration.strip_adjustment import with_strip_adjustment
+    from lidarcal.errors import InputError
+
+    strips, traj, trues, delta, errs = _block_with_errors(seed=7)
+    res0 = calibrate(strips, traj, iterations=2, max_tiles_per_pair=8, max_points_per_pair=6000,
+                     strip_adjustment_seconds=0)
+    assert "strip_adjustment" not in res0.estimability
+    assert res0.trajectory_errors and all("method" not in e for e in res0.trajectory_errors)
+    res = with_strip_adjustment(copy.deepcopy(res0), strips, traj, None,
+                                dict(res0.options, strip_adjustment_seconds=1.0))
+    info = res.estimability["strip_adjustment"]
+    assert info["observations"] > 1000 and info["node_seconds"] == 1.0 and info["nodes"][0] >= 10
+    assert [e["strip"] for e in res.trajectory_errors] == [s.name for s in strips]
+    assert all(e["method"] == "strip_adjustment" for e in res.trajectory_errors)
+    np.testing.assert_array_equal(res0.delta, res.delta)
+    assert res.timings["strip_adjustment_s"] > 0
+    with pytest.raises(InputError, match="strip_adjustment_seconds"):
+        with_strip_adjustment(res0, strips, traj, None, dict(res0.options, strip_adjustment_seconds=-1))
