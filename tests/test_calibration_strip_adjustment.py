@@ -137,3 +137,22 @@ def test_calibrate_stores_the_strip_adjustment_and_keeps_the_biases():
     assert res.timings["strip_adjustment_s"] > 0
     with pytest.raises(InputError, match="strip_adjustment_seconds"):
         with_strip_adjustment(res0, strips, traj, None, dict(res0.options, strip_adjustment_seconds=-1))
+
+
+def test_error_model_of_takes_the_model_the_calibration_used():
+    """Whatever sigma/tau the calibration reports per component (e.g. estimated from the data)
+    is the prior; otherwise the options; the vertical series is always estimated."""
+    from lidarcal.calibration import CalibrationResult
+    from lidarcal.calibration.strip_adjustment import error_model_of
+
+    res = CalibrationResult(delta=np.zeros(8), covariance=np.zeros((8, 8)))
+    res.options = {"position_sigma_m": [0.02, 0.02, 0.0], "position_tau_s": 30.0,
+                   "attitude_sigma_deg": [0.0025, 0.0025, 0.005], "attitude_tau_s": 60.0}
+    sig, taus = error_model_of(res)
+    np.testing.assert_allclose(sig[:3], [0.02, 0.02, 0.03])
+    np.testing.assert_allclose(sig[3:], np.radians([0.0025, 0.0025, 0.005]))
+    res.estimability = {"error_model": {"shift_Y": {"sigma": 0.05, "tau_s": 7.0},
+                                        "heading": {"sigma": 36.0, "tau_s": 200.0}, "model": {}}}
+    sig, taus = error_model_of(res)
+    assert sig[1] == 0.05 and taus[1] == 7.0 and taus[0] == 30.0
+    np.testing.assert_allclose(sig[5], np.radians(0.01)) and taus[5] == 200.0

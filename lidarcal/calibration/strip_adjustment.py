@@ -35,8 +35,9 @@ _ATT = (3, 4, 5)   # design columns dw, dphi, dk: an INS attitude error acts lik
 
 def error_model_of(result, keep_vertical: bool = True):
     """The six a-priori sigmas (m, rad) and correlation times (s) of the error series: the
-    calibration's error model (``estimability.error_model`` when it holds an estimate, else the
-    options ``position_*`` / ``attitude_*``). Decision: the vertical series is always estimated
+    calibration's error model (per component ``sigma``, ``tau_s`` of ``estimability.error_model``
+    when the calibration reports the model it used, e.g. estimated from the data; else the options
+    ``position_*`` / ``attitude_*``). Decision: the vertical series is always estimated
     here (``keep_vertical``), the control fixes its mean."""
     opts = result.options or {}
     pos = np.asarray(opts.get("position_sigma_m", (0.02, 0.02, 0.03)), float).copy()
@@ -46,10 +47,10 @@ def error_model_of(result, keep_vertical: bool = True):
     seen = (result.estimability or {}).get("error_model") or {}
     for c, name in enumerate(NUISANCE_NAMES):
         e = seen.get(name) or {}
-        if e.get("estimated_sigma") and e.get("estimated_tau_s"):      # a data-driven model
-            unit = 1.0 if c < 3 else np.pi / (180.0 * 3600.0)
-            sig[c] = float(e["estimated_sigma"]) * unit
-            taus[c] = float(e["estimated_tau_s"])
+        if isinstance(e, dict) and e.get("sigma") and e.get("tau_s"):     # the model the calibration used
+            unit = 1.0 if c < 3 else np.pi / (180.0 * 3600.0)          # m, or arc-seconds
+            sig[c] = float(e["sigma"]) * unit
+            taus[c] = float(e["tau_s"])
     if keep_vertical and not sig[2] > 0:
         sig[2] = float(opts.get("vertical_sigma_m", 0.03)) or 0.03
     return sig, taus
