@@ -155,4 +155,5 @@ def test_error_model_of_takes_the_model_the_calibration_used():
                                         "heading": {"sigma": 36.0, "tau_s": 200.0}, "model": {}}}
     sig, taus = error_model_of(res)
     assert sig[1] == 0.05 and taus[1] == 7.0 and taus[0] == 30.0
-    np.testing.assert_allclose(sig[5], np.radians(0.01)) and taus[5] == 200.0
+    np.testing.assert_allclose(sig[5], np.radians(0.01))
+    assert taus[5] == 200.0
