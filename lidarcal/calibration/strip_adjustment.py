@@ -354,5 +354,8 @@ def with_strip_adjustment(result, strips, trajectory, control, opts: dict):
     if len(entries) == len(result.trajectory_errors):
         result.trajectory_errors = entries
         result.estimability["strip_adjustment"] = info
-    result.timings["strip_adjustment_s"] = round(time.perf_counter() - t0, 2)
+    took = time.perf_counter() - t0
+    result.timings["strip_adjustment_s"] = round(took, 2)
+    if "calibrate_s" in result.timings:          # the whole calibrate() call, this step included
+        result.timings["calibrate_s"] = float(result.timings["calibrate_s"]) + took
     return result
