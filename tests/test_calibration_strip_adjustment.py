@@ -157,3 +157,30 @@ def test_error_model_of_takes_the_model_the_calibration_used():
     assert sig[1] == 0.05 and taus[1] == 7.0 and taus[0] == 30.0
     np.testing.assert_allclose(sig[5], np.radians(0.01))
     assert taus[5] == 200.0
+
+
+def test_apply_carries_the_range_and_scale_refinement():
+    """The entries' ``bias_refinement`` (dr, dS) is applied with ``--trajectory-errors`` exactly
+    as if it were part of the biases; without it (older files) nothing is added."""
+    from lidarcal.calibration import CalibrationResult, apply_calibration
+    from lidarcal.calibration.apply import bias_refinement
+
+    strips, traj, _, delta = _tc.block(seed=3)
+    s = strips[0]
+    t0, t1 = float(s.gps_time.min()), float(s.gps_time.max())
+    entry = {"strip": s.name, "t0": t0, "step": t1 - t0, "nodes": 2, "values": [[0.0] * 6] * 2}
+    ref = np.zeros(8)
+    ref[6], ref[7] = 0.05, 2e-4
+    old = CalibrationResult(delta=delta.copy(), covariance=np.eye(8) * 1e-8, trajectory_errors=[dict(entry)])
+    new = CalibrationResult(delta=delta.copy(), covariance=np.eye(8) * 1e-8,
+                            trajectory_errors=[dict(entry, bias_refinement=ref.tolist())])
+    moved = CalibrationResult(delta=delta + ref, covariance=np.eye(8) * 1e-8)
+    assert bias_refinement(old) is None
+    np.testing.assert_allclose(bias_refinement(new), ref)
+    x_new, _ = apply_calibration(s, traj, new, trajectory_errors=True)
+    x_moved, _ = apply_calibration(s, traj, moved)
+    np.testing.assert_allclose(x_new, x_moved, atol=1e-9)
+    x_old, _ = apply_calibration(s, traj, old, trajectory_errors=True)
+    x_plain, _ = apply_calibration(s, traj, old)
+    np.testing.assert_allclose(x_old, x_plain, atol=1e-12)
+    assert np.abs(x_new - x_old).max() > 0.01

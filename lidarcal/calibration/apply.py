@@ -76,6 +76,19 @@ def trajectory_error_at(result: CalibrationResult, t, max_gap_s: float = 30.0) -
     return out
 
 
+def bias_refinement(result) -> Optional[np.ndarray]:
+    """The strip adjustment's common refinement of the range bias and mirror scale
+    (``bias_refinement`` of the ``trajectory_errors`` entries, an (8,) vector; the lever-arm and
+    boresight parts are in the series themselves), applied with ``--trajectory-errors``; None
+    for files without it (older files, or the calibration's nuisances)."""
+    for e in result.trajectory_errors or []:
+        r = e.get("bias_refinement")
+        if r is not None:
+            r = np.asarray(r, float).reshape(-1)
+            return r if r.size == M and np.all(np.isfinite(r)) else None
+    return None
+
+
 def apply_calibration(strip, trajectory, result: CalibrationResult, dt: Optional[float] = None,
                       return_geometry: bool = False, workers: int = 2, chunk: int = 250_000,
                       trajectory_errors: bool = False):
@@ -113,8 +126,10 @@ def apply_calibration(strip, trajectory, result: CalibrationResult, dt: Optional
     corr = np.empty((n, 3))
     geoms = {}
 
+    refine = None
     if trajectory_errors:
         trajectory_error_at(result, t[:: max(1, n // 10_000)])   # refuse early, before any work
+        refine = bias_refinement(result)
 
     def _part(a):
         b = min(a + chunk, n)
@@ -125,6 +140,8 @@ def apply_calibration(strip, trajectory, result: CalibrationResult, dt: Optional
             ang = np.zeros((b - a, M))
             ang[:, 3:6] = e[:, 3:6]          # pitch, roll, heading act like dw, dphi, dk
             c = c + e[:, :3] + correction(g, ang)
+            if refine is not None:           # the strip adjustment's range / scale refinement
+                c = c + correction(g, refine)
         corr[a:b] = c
         np.subtract(xyz_in[a:b], c, out=out[a:b])
         if return_geometry:

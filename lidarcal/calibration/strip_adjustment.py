@@ -202,16 +202,17 @@ def _observations(corrected, times, elig, nodes, control, opts, points_per_pair,
     return sp.vstack(blocks, format="csr"), np.concatenate(ls), np.concatenate(flags), np.concatenate(gb)
 
 
-def _refinable(result) -> np.ndarray:
+def _refinable(result, with_range: bool = True) -> np.ndarray:
     """Indices of the solved biases a per-strip shift and attitude series can carry: the lever
-    arm dX, dY, dZ (a shift per strip) and the boresight dw, dphi, dk (the attitude columns),
-    with a positive definite covariance block."""
+    arm dX, dY, dZ (a shift per strip) and the boresight dw, dphi, dk (the attitude columns);
+    with ``with_range`` also the range bias dr and the mirror scale dS (carried as the entries'
+    ``bias_refinement``, applied by ``apply``); those with a positive definite covariance block."""
     cov = np.asarray(result.covariance, float)
     status = result.status or {}
     from ..biasmodel import PARAM_NAMES
 
-    idx = np.array([j for j in range(6) if status.get(PARAM_NAMES[j]) == "estimated" and cov[j, j] > 0],
-                   np.int64)
+    idx = np.array([j for j in range(8 if with_range else 6)
+                    if status.get(PARAM_NAMES[j]) == "estimated" and cov[j, j] > 0], np.int64)
     if idx.size:
         try:
             np.linalg.cholesky(cov[np.ix_(idx, idx)])
@@ -225,7 +226,7 @@ def _refinement_series(r, ref, corrected, nodes) -> np.ndarray:
     refinements add to the attitude errors (the same columns), lever-arm refinements to the
     shift through the strip's mean lever-arm partials (the body-to-map rotation)."""
     out = np.zeros((nodes.n, 6))
-    full = np.zeros(6)
+    full = np.zeros(8)
     full[ref] = r
     for i, (_, g) in enumerate(corrected):
         n = g.x.shape[0]
@@ -263,6 +264,7 @@ def _prepare(strips, trajectory, result, opts, surface_points, rng):
 def adjust_strips(strips, trajectory, result, control=None, *, node_seconds: Optional[float] = None,
                   points_per_pair: int = 40_000, chain: bool = True, iterations: int = 3,
                   seed: int = 0, corrected=None, obs_factor: float = 1.0, info: Optional[dict] = None,
+                  refine_range: bool = True,
                   refine_biases: bool = True, surface_points: int = 150_000) -> List[dict]:
     """The strip adjustment (module docstring): returns per strip a ``trajectory_errors`` entry
     ``{strip, t0, step, nodes, names, values}`` (values (nodes, 6): shift E, N, U in m; pitch,
@@ -287,7 +289,7 @@ def adjust_strips(strips, trajectory, result, control=None, *, node_seconds: Opt
         return []
     sig, taus = error_model_of(result)
     Q = prior_precision(nodes, sig, taus, chain=chain)
-    ref = _refinable(result) if refine_biases else np.zeros(0, np.int64)
+    ref = _refinable(result, refine_range) if refine_biases else np.zeros(0, np.int64)
     if ref.size:
         # the calibrated biases are known to their covariance, not exactly: a common refinement
         # of the representable ones (lever arm, boresight) with that covariance as its prior
@@ -313,12 +315,19 @@ def adjust_strips(strips, trajectory, result, control=None, *, node_seconds: Opt
                      "prior": "one Gauss-Markov chain through the flight" if chain else "independent strips",
                      "bias_refinement": {PARAM_NAMES[j]: float(v) for j, v in zip(ref, x[6 * nodes.n:])}})
     v = x[:6 * nodes.n].reshape(nodes.n, 6).copy()
+    rest = np.zeros(8)
     if ref.size:
         v += _refinement_series(x[6 * nodes.n:], ref, corrected, nodes)
-    return [{"strip": names[i], "t0": float(nodes.t0[i]), "step": float(nodes.step[i]),
-             "nodes": int(nodes.k[i]), "names": list(NUISANCE_NAMES),
-             "values": v[nodes.first[i]:nodes.first[i] + nodes.k[i]].tolist(), "method": "strip_adjustment"}
-            for i in range(len(strips))]
+        rest[ref] = x[6 * nodes.n:]
+        rest[:6] = 0.0                     # carried by the series; dr, dS are applied as biases
+    out = [{"strip": names[i], "t0": float(nodes.t0[i]), "step": float(nodes.step[i]),
+            "nodes": int(nodes.k[i]), "names": list(NUISANCE_NAMES),
+            "values": v[nodes.first[i]:nodes.first[i] + nodes.k[i]].tolist(), "method": "strip_adjustment"}
+           for i in range(len(strips))]
+    if np.any(rest):
+        for e in out:
+            e["bias_refinement"] = rest.tolist()
+    return out
 
 
 def with_strip_adjustment(result, strips, trajectory, control, opts: dict):
