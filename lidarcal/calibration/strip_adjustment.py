@@ -11,6 +11,9 @@ nodes and interpolated linearly in time. Observations: the point-to-patch normal
 every overlapping strip pair on the *corrected* points (Habib Eq. 11 with the biases removed,
 Section 2.3.1) on a denser sample than the calibration's, and the control points against every
 strip (Habib Eq. 12), which fix the vertical mean error that strip differences cannot see.
+A common refinement of the solved biases, with the calibration's covariance as its prior,
+takes up what is left of their error (lever arm and boresight carried into the series; range
+bias and mirror scale as the entries' ``bias_refinement``, applied by ``apply``).
 Prior: one first-order Gauss-Markov chain per component through the whole flight in time
 order (:func:`lidarcal.calibration.nuisance.gauss_markov_chain_precision`: consecutive strips a
 turn apart share most of a long-correlated error). The posterior mean (Tukey-reweighted) is
