@@ -4,7 +4,7 @@ docs/calibration.md, *Strip adjustment*).
 
 The calibration's nuisances (:mod:`lidarcal.calibration.nuisance`) are estimated on the sparse
 sample of the calibration, with the strips' error series independent of each other and (with
-control) no vertical series. Here the biases are known, so the only unknowns are the six error
+control) no vertical series. Here the biases are held, so the unknowns are the six error
 series of every strip (ground shift E, N, U; pitch, roll, heading acting through the dw, dphi,
 dk columns of Habib Eq. 8, or of the full attitude when the calibration used it), sampled at
 nodes and interpolated linearly in time. Observations: the point-to-patch normal distances of
@@ -267,14 +267,21 @@ def _prepare(strips, trajectory, result, opts, surface_points, rng):
 def adjust_strips(strips, trajectory, result, control=None, *, node_seconds: Optional[float] = None,
                   points_per_pair: int = 40_000, chain: bool = True, iterations: int = 3,
                   seed: int = 0, corrected=None, obs_factor: float = 1.0, info: Optional[dict] = None,
-                  refine_range: bool = True,
-                  refine_biases: bool = True, surface_points: int = 150_000) -> List[dict]:
+                  refine_biases: bool = True, refine_range: bool = True,
+                  surface_points: int = 150_000) -> List[dict]:
     """The strip adjustment (module docstring): returns per strip a ``trajectory_errors`` entry
-    ``{strip, t0, step, nodes, names, values}`` (values (nodes, 6): shift E, N, U in m; pitch,
-    roll, heading in rad), readable by :func:`lidarcal.calibration.apply.trajectory_error_at`.
+    ``{strip, t0, step, nodes, names, values, method}`` (values (nodes, 6): shift E, N, U in m;
+    pitch, roll, heading in rad; ``bias_refinement`` when dr or dS were refined), readable by
+    :func:`lidarcal.calibration.apply.trajectory_error_at`.
 
-    ``corrected``: optional per strip ``(xyz_corrected, geometry)`` with the biases applied
-    (computed with :func:`lidarcal.calibration.apply.apply_calibration` otherwise).
+    ``node_seconds``: node spacing (default the option ``strip_adjustment_seconds``, 1 s);
+    ``points_per_pair``: S1 points of a strip pair (half each way); ``chain``: one GM chain
+    through the flight (else independent strips); ``iterations``: Tukey reweightings;
+    ``obs_factor``: variance factor of the strip observations; ``refine_biases`` /
+    ``refine_range``: the common bias refinement (with dr, dS); ``surface_points``: most
+    eligible points a strip (seeded sample); ``info``: filled with a summary (observations,
+    nodes, scale, prior, refinement); ``corrected``: optional per strip ``(xyz_corrected,
+    geometry)`` of all its points with the biases applied (else :func:`_prepare` builds them).
     """
     opts = dict(result.options or {})
     node_dt = float(opts.get("strip_adjustment_seconds", 1.0) or 1.0) if node_seconds is None else float(node_seconds)
@@ -295,7 +302,7 @@ def adjust_strips(strips, trajectory, result, control=None, *, node_seconds: Opt
     ref = _refinable(result, refine_range) if refine_biases else np.zeros(0, np.int64)
     if ref.size:
         # the calibrated biases are known to their covariance, not exactly: a common refinement
-        # of the representable ones (lever arm, boresight) with that covariance as its prior
+        # with that covariance as its prior (Habib Eq. 11, 12 columns of the corrected points)
         A = sp.hstack([A, sp.csr_matrix(G[:, ref])], format="csr")
         Qr = np.linalg.inv(np.asarray(result.covariance, float)[np.ix_(ref, ref)])
         Q = sp.block_diag([Q, sp.csr_matrix(Qr)], format="csr")
