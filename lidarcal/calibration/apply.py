@@ -76,6 +76,19 @@ def trajectory_error_at(result: CalibrationResult, t, max_gap_s: float = 30.0) -
     return out
 
 
+def bias_refinement(result) -> Optional[np.ndarray]:
+    """The strip adjustment's common refinement of the range bias and mirror scale
+    (``bias_refinement`` of the ``trajectory_errors`` entries, an (8,) vector; the lever-arm and
+    boresight parts are in the series themselves), applied with ``--trajectory-errors``; None
+    for files without it (older files, or the calibration's nuisances)."""
+    for e in result.trajectory_errors or []:
+        r = e.get("bias_refinement")
+        if r is not None:
+            r = np.asarray(r, float).reshape(-1)
+            return r if r.size == M and np.all(np.isfinite(r)) else None
+    return None
+
+
 def apply_calibration(strip, trajectory, result: CalibrationResult, dt: Optional[float] = None,
                       return_geometry: bool = False, workers: int = 2, chunk: int = 250_000,
                       trajectory_errors: bool = False):
@@ -89,9 +102,11 @@ def apply_calibration(strip, trajectory, result: CalibrationResult, dt: Optional
     GIL; the result does not depend on either).
 
     ``trajectory_errors``: also remove the GNSS/INS errors the calibration estimated for this
-    strip (its nuisance parameters, :func:`trajectory_error_at`): a ground shift plus the
-    attitude errors through the boresight columns of Eq. 8, i.e. the strip adjustment of the
-    same model. Decision: off by default, because these are estimates of one flight's errors
+    strip (``trajectory_errors`` of calibration.json, :func:`trajectory_error_at`: the strip
+    adjustment of :mod:`lidarcal.calibration.strip_adjustment`, or the nuisance parameters in
+    files written before it or with ``strip_adjustment_seconds=0``): a ground shift plus the
+    attitude errors through the boresight columns of Eq. 8 (docs/calibration.md, *Strip
+    adjustment*). Decision: off by default, because these are estimates of one flight's errors
     (valid for the strips calibrated, not for other flights) and only their strip-to-strip
     differences are well determined. The strip is not modified. Raises
     :class:`lidarcal.errors.TimeSpanError` when the trajectory does not cover the points or
@@ -111,8 +126,10 @@ def apply_calibration(strip, trajectory, result: CalibrationResult, dt: Optional
     corr = np.empty((n, 3))
     geoms = {}
 
+    refine = None
     if trajectory_errors:
         trajectory_error_at(result, t[:: max(1, n // 10_000)])   # refuse early, before any work
+        refine = bias_refinement(result)
 
     def _part(a):
         b = min(a + chunk, n)
@@ -123,6 +140,8 @@ def apply_calibration(strip, trajectory, result: CalibrationResult, dt: Optional
             ang = np.zeros((b - a, M))
             ang[:, 3:6] = e[:, 3:6]          # pitch, roll, heading act like dw, dphi, dk
             c = c + e[:, :3] + correction(g, ang)
+            if refine is not None:           # the strip adjustment's range / scale refinement
+                c = c + correction(g, refine)
         corr[a:b] = c
         np.subtract(xyz_in[a:b], c, out=out[a:b])
         if return_geometry:
