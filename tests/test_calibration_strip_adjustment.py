@@ -137,6 +137,8 @@ def test_calibrate_stores_the_strip_adjustment_and_keeps_the_biases():
     assert res.timings["strip_adjustment_s"] > 0
     with pytest.raises(InputError, match="strip_adjustment_seconds"):
         with_strip_adjustment(res0, strips, traj, None, dict(res0.options, strip_adjustment_seconds=-1))
+    with pytest.raises(InputError, match="strip_adjustment_seconds"):
+        calibrate(strips, traj, strip_adjustment_seconds=-1)   # refused before any work
 
 
 def test_error_model_of_takes_the_model_the_calibration_used():

@@ -126,6 +126,13 @@ def _options(options: dict) -> dict:
                 "attitude_tau_s"):
         if not float(opts[key]) > 0:
             raise InputError(f"option {key} must be positive (got {opts[key]})")
+    try:
+        sa = float(opts["strip_adjustment_seconds"] or 0.0)
+    except (TypeError, ValueError):
+        sa = float("nan")
+    if not (np.isfinite(sa) and sa >= 0):
+        raise InputError(f"option strip_adjustment_seconds must be a number of seconds >= 0 (0: off), "
+                         f"got {opts['strip_adjustment_seconds']!r}")
     opts["attitude_sigma_deg"] = [float(v) for v in opts["attitude_sigma_deg"]]
     opts["exclude_classes"] = [int(v) for v in (opts["exclude_classes"] or ())]
     opts["position_sigma_m"] = [float(v) for v in opts["position_sigma_m"]]
