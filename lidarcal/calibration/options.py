@@ -42,7 +42,7 @@ DEFAULTS = {
     "last_returns": True,        # correspondences on last returns only
     "exclude_classes": (4, 5, 7, 18),  # LAS medium/high vegetation and noise
     "nuisance": True,            # per-strip trajectory errors as nuisance parameters (honest sigmas)
-    "strip_adjustment_seconds": 1.0,  # s, node spacing of the strip adjustment (trajectory_errors; 0: off)
+    "strip_adjustment_seconds": 0.0,  # s, node spacing of the strip adjustment (trajectory_errors; 0: off)
     "nuisance_seconds": 3.0,     # s, node spacing of the Gauss-Markov nuisances; 0: one set per strip
     "position_tau_s": 30.0,      # s, correlation time of the GNSS position errors (first-order GM)
     "attitude_tau_s": 60.0,      # s, correlation time of the INS attitude errors

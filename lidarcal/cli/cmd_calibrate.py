@@ -76,6 +76,10 @@ def register(sub) -> None:
                    help="run the (strip pair, tile) tasks on Dask: local[:N] starts a LocalCluster of N "
                         "worker processes, tcp://host:port uses a running scheduler; the same result as "
                         "without (docs/scale.md; pip install 'lidarcal[dask]')")
+    p.add_argument("--strip-adjustment", action="store_true",
+                   help="also adjust the strips of this flight (their GNSS/INS error series, biases held) "
+                        "for `apply --trajectory-errors`; costs about half a calibration more "
+                        "(docs/calibration.md, *Strip adjustment*)")
     g = p.add_argument_group("GNSS/INS error model (the honest sigmas; from the trajectory's processing "
                              "report; defaults: a post-processed POS AV 610 class solution)")
     g.add_argument("--gnss-sigma", metavar="H,V", help="GNSS position error, 1 sigma, horizontal and "
@@ -96,8 +100,9 @@ def register(sub) -> None:
     a.add_argument("--extra-dims", action="store_true",
                    help="store the applied correction as extra dimensions corr_x, corr_y, corr_z")
     a.add_argument("--trajectory-errors", action="store_true",
-                   help="also remove the GNSS/INS errors the calibration estimated for this strip (its "
-                        "nuisance parameters: a strip adjustment of the same flight; docs/calibration.md)")
+                   help="also remove the GNSS/INS errors the calibration estimated for this strip (the "
+                        "strip adjustment of `calibrate --strip-adjustment`, else its nuisance parameters; "
+                        "docs/calibration.md)")
     a.add_argument("--covariance-sets", action="store_true",
                    help="also write NGA pre-computed covariance sets of the corrected points: the "
                         "calibration covariance propagated through Habib Eq. 13 (CovarianceSetID extra "
@@ -119,6 +124,8 @@ def run_calibrate(args) -> int:
     check_crs(args)
     check_numbers(args, "gnss_tau", "ins_tau")
     options = _error_model(args)
+    if getattr(args, "strip_adjustment", False):
+        options["strip_adjustment_seconds"] = 1.0
     options.update(_option_pairs(args.option))
     options = calibration_options(options, prefix="--option ")
     if args.dask:
