@@ -195,4 +195,4 @@ def test_error_model_options_are_checked(bad):
 
     with pytest.raises(InputError):
         _options(bad)
-    assert _options({})["error_model"] == "prior"     # opt-in (docs/calibration.md, why)
+    assert _options({})["error_model"] == "auto"      # the prior unless the data reject it (docs/calibration.md)

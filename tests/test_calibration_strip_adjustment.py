@@ -139,6 +139,13 @@ def test_calibrate_stores_the_strip_adjustment_and_keeps_the_biases():
         with_strip_adjustment(res0, strips, traj, None, dict(res0.options, strip_adjustment_seconds=-1))
     with pytest.raises(InputError, match="strip_adjustment_seconds"):
         calibrate(strips, traj, strip_adjustment_seconds=-1)   # refused before any work
+    # GNSS errors correlated over less than two node spacings: skipped, the nuisances kept
+    short = copy.deepcopy(res0)
+    for name in ("shift_X", "shift_Y", "shift_Z"):
+        short.estimability["error_model"][name]["tau_s"] = 0.8
+    out = with_strip_adjustment(short, strips, traj, None, dict(res0.options, strip_adjustment_seconds=1.0))
+    assert out.estimability["strip_adjustment"]["skipped"].startswith("strip adjustment skipped")
+    assert out.trajectory_errors == res0.trajectory_errors
 
 
 def test_error_model_of_takes_the_model_the_calibration_used():

@@ -362,6 +362,19 @@ def with_strip_adjustment(result, strips, trajectory, control, opts: dict):
         return result
     t0 = time.perf_counter()
     info: dict = {}
+    # decision (docs/calibration.md, *Strip adjustment*): GNSS errors correlated over less than
+    # two node spacings cannot be followed by the node series; they average out over a strip,
+    # and a series fitted to them only adds noise (robustness matrix: the short rows went from
+    # 1.04-1.10x with the biases only to 1.5-1.9x): the calibration's nuisances are kept
+    tau_pos = float(np.min(error_model_of(result)[1][:3]))
+    if tau_pos < 2.0 * sec:
+        msg = (f"strip adjustment skipped: the GNSS errors are correlated over {tau_pos:.2g} s, less than "
+               f"two node spacings ({sec:g} s); they average out over a strip, so apply the biases only "
+               "(without --trajectory-errors)")
+        logging.getLogger(__name__).warning(msg)
+        result.warnings.append(msg)
+        result.estimability["strip_adjustment"] = {"skipped": msg, "position_tau_s": tau_pos}
+        return result
     try:
         entries = adjust_strips(strips, trajectory, result, control, node_seconds=sec,
                                 seed=int(opts.get("seed", 0)), info=info)
