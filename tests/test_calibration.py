@@ -312,9 +312,10 @@ def test_cli_calibrate_apply_and_errors(tmp_path, synth_block, synth_result):
     rc = main(["calibrate", *map(str, paths), "--trajectory", str(tp), "--out", str(out),
                "--report", str(rep), "--option", "nuisance=False", "--option", "iterations=4",
                "--gnss-sigma", "0.015,0.025", "--ins-sigma", "7.2,14.4", "--gnss-tau", "45",
-               "--no-progress"])
+               "--strip-adjustment", "--no-progress"])
     assert rc == 0 and out.is_file()
     o_used = json.loads(out.read_text())["options"]
+    assert o_used["strip_adjustment_seconds"] == 1.0     # --strip-adjustment (no nuisances: not run)
     assert o_used["position_sigma_m"] == [0.015, 0.015, 0.025] and o_used["position_tau_s"] == 45
     np.testing.assert_allclose(o_used["attitude_sigma_deg"], [0.002, 0.002, 0.004])
     assert main(["apply", "--calibration", str(out), "--trajectory", str(tp), str(paths[0]),
