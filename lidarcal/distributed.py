@@ -247,18 +247,11 @@ class CalibrationTiles:
     def results(self, delta, scale, iteration, xfull, cancel=None):
         delta = np.asarray(delta, float)
         xfull = np.asarray(xfull, float)
+        from .calibration.reduce import in_index_order
+
         futs = [self.client.submit(_tile_task, self.token, f, delta, float(scale), int(iteration), self.opts,
                                    self.P, xfull, pure=False) for f in self.inputs]
-        try:
-            for k in range(len(futs)):
-                check(cancel)
-                out = futs[k].result()
-                futs[k] = None
-                yield k, out
-        finally:
-            for f in futs:
-                if f is not None:
-                    f.cancel()
+        yield from in_index_order(futs, cancel)
 
     def close(self) -> None:
         try:

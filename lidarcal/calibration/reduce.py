@@ -111,3 +111,22 @@ class single_blas_thread:
         if lib is not None and self._old is not None and self._old != 1:
             lib[0](self._old)
         return False
+
+
+def in_index_order(futures: list, cancel=None):
+    """``(k, result)`` of ``futures`` (concurrent.futures or dask.distributed futures) in index
+    order, each released once taken; the rest are cancelled when the consumer stops early or
+    ``cancel`` fires (:func:`lidarcal.progress.check`). Both engines of the tile tasks feed
+    :class:`TreeSum` through it."""
+    from ..progress import check
+
+    try:
+        for k in range(len(futures)):
+            check(cancel)
+            out = futures[k].result()
+            futures[k] = None
+            yield k, out
+    finally:
+        for f in futures:
+            if f is not None:
+                f.cancel()

@@ -34,7 +34,7 @@ from . import attitude
 from .nuisance import NUISANCE_NAMES
 from .observations import (_choose_tiles, _control_task, _eligible, _Pair, _StripData, _TileCache, TileInput,
                            slim_geometry, tile_sums)
-from .reduce import TreeSum, single_blas_thread
+from .reduce import TreeSum, in_index_order, single_blas_thread
 
 log = logging.getLogger(__name__)
 M = len(PARAM_NAMES)
@@ -261,15 +261,8 @@ class Workspace:
         ex = cf.ThreadPoolExecutor(max_workers=max(1, int(self.opts["workers"])))
         futs = [ex.submit(task, k) for k in range(len(self.tasks))]
         try:
-            for k in range(len(futs)):
-                check(cancel)
-                out = futs[k].result()
-                futs[k] = None
-                yield k, out
+            yield from in_index_order(futs, cancel)
         finally:
-            for f in futs:
-                if f is not None:
-                    f.cancel()
             ex.shutdown(wait=True)
             blas.__exit__(None, None, None)
 

@@ -223,15 +223,16 @@ def strip_from_lasdata(las, path: Optional[str] = None) -> Strip:
                  time_system=_time_system(header), path=path, las=las)
 
 
-def read_strips(paths: Iterable, split_by_source: bool = True) -> List[Strip]:
+def read_strips(paths: Iterable, split_by_source: bool = True, reader=None) -> List[Strip]:
     """Read several files; a file holding several point source ids is split into strips.
 
     Strips are named ``<file stem>`` or ``<file stem>#<point source id>`` and ordered by file,
-    then by point source id.
+    then by point source id. ``reader``: the function reading one file (default
+    :func:`read_las`; :func:`lidarcal.io.slim.read_las_slim` for the calibration's fields).
     """
     strips: List[Strip] = []
     for p in paths:
-        s = read_las(p)
+        s = (reader or read_las)(p)
         ids = s.point_source_ids
         if split_by_source and ids.size > 1:
             for pid in ids:

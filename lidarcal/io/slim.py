@@ -17,7 +17,7 @@ from typing import Iterable, List
 import numpy as np
 
 from ..errors import InputError
-from .las import Strip, _check_readable, _parse_crs, _time_system
+from .las import Strip, _check_readable, _parse_crs, _time_system, read_strips
 
 #: the fields kept besides x, y, z and gps_time (the eligibility test and the strip split)
 SLIM_DIMS = ("return_number", "number_of_returns", "classification", "point_source_id")
@@ -76,15 +76,4 @@ def read_las_slim(path, chunk: int = CHUNK) -> Strip:
 
 def read_strips_slim(paths: Iterable, split_by_source: bool = True) -> List[Strip]:
     """:func:`lidarcal.io.las.read_strips` with slim strips (the same strips, names and order)."""
-    strips: List[Strip] = []
-    for p in paths:
-        s = read_las_slim(p)
-        ids = s.point_source_ids
-        if split_by_source and ids.size > 1:
-            for pid in ids:
-                sub = s.subset(s.dims["point_source_id"] == pid)
-                sub.name = f"{s.name}#{int(pid)}"
-                strips.append(sub)
-        else:
-            strips.append(s)
-    return strips
+    return read_strips(paths, split_by_source, reader=read_las_slim)
