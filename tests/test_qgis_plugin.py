@@ -169,6 +169,15 @@ def test_calibrate_gnss_ins_error_model_matches_the_engine_defaults(plugin):
     assert opts["attitude_tau_s"] == DEFAULTS["attitude_tau_s"]
     opts = gnss_ins_options(alg, dict(defaults, INS_SIGMA_RP=5.4, GNSS_SIGMA_V=0.05), ctx)
     assert opts["attitude_sigma_deg"][0] == pytest.approx(0.0015) and opts["position_sigma_m"][2] == 0.05
+    # the error model choice and the strip adjustment: the engine's defaults unless asked
+    from qgis_plugin.algorithms.calibrate import ERROR_MODELS, model_options
+
+    for k in ("ERROR_MODEL", "STRIP_ADJUSTMENT"):
+        assert alg.parameterDefinition(k).flags() & QgsProcessingParameterDefinition.FlagAdvanced
+    assert model_options(alg, {}, ctx) == {"error_model": DEFAULTS["error_model"]}
+    assert DEFAULTS["strip_adjustment_seconds"] == 0
+    assert model_options(alg, {"ERROR_MODEL": ERROR_MODELS.index("estimate"), "STRIP_ADJUSTMENT": True},
+                         ctx) == {"error_model": "estimate", "strip_adjustment_seconds": 1.0}
 
 
 def test_menu_action_opens_the_workflow_dialog(plugin):

@@ -32,6 +32,20 @@ def gnss_ins_options(alg, parameters, context):
         v["INS_TAU"])
 
 
+#: the engine's ``error_model`` choices, in the order of the ERROR_MODEL enum (docs/calibration.md)
+ERROR_MODELS = ("auto", "prior", "estimate")
+
+
+def model_options(alg, parameters, context):
+    """Engine options of the advanced ERROR_MODEL and STRIP_ADJUSTMENT parameters: which GNSS/INS
+    error model the nuisances use (auto: the prior unless the data reject it) and whether the
+    strips of the flight are adjusted for *Apply calibration*'s trajectory errors."""
+    out = {"error_model": ERROR_MODELS[alg.parameterAsEnum(parameters, "ERROR_MODEL", context)]}
+    if alg.parameterAsBool(parameters, "STRIP_ADJUSTMENT", context):
+        out["strip_adjustment_seconds"] = 1.0
+    return out
+
+
 def read_inputs(alg, parameters, context, with_control=True, split=True):
     """(strips, trajectory, control) read through the engine; trajectory in the strips' CRS/time."""
     las = bridge.engine("io.las")
@@ -95,6 +109,17 @@ class CalibrateStrips(LidarcalAlgorithm):
                                              minValue=lo)
             p.setFlags(p.flags() | compat.ADVANCED)
             self.addParameter(p)
+        p = QgsProcessingParameterEnum("ERROR_MODEL", tr("GNSS/INS error model: auto (the figures above unless the "
+                                                         "data reject them), prior (as given), estimate (from "
+                                                         "the data)"), options=list(ERROR_MODELS),
+                                       defaultValue=0)
+        p.setFlags(p.flags() | compat.ADVANCED)
+        self.addParameter(p)
+        p = QgsProcessingParameterBoolean("STRIP_ADJUSTMENT", tr("Also adjust the strips of this flight (for "
+                                                                 "removing their GNSS/INS errors when applying)"),
+                                          defaultValue=False)
+        p.setFlags(p.flags() | compat.ADVANCED)
+        self.addParameter(p)
         self.addParameter(QgsProcessingParameterFileDestination("OUTPUT", tr("Calibration result"), CALIB_FILTER))
         self.addParameter(QgsProcessingParameterFileDestination("REPORT", tr("Calibration report"),
                                                                 "HTML files (*.html)", optional=True))
@@ -127,6 +152,7 @@ class CalibrateStrips(LidarcalAlgorithm):
         if self.parameterAsInt(parameters, "MAX_POINTS", context) > 0:
             options["max_points_per_pair"] = self.parameterAsInt(parameters, "MAX_POINTS", context)
         options.update(gnss_ins_options(self, parameters, context))
+        options.update(model_options(self, parameters, context))
         result = cal.calibrate(strips, traj, control=control, pairs=pairs, params=params,
                                progress=bridge.progress_for(feedback, 0.0, 0.95), cancel=bridge.cancel_for(feedback),
                                **options)
