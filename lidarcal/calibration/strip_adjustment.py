@@ -32,6 +32,8 @@ from ..errors import InputError
 from ..correspondence import overlap_fraction, point_to_patch
 from ..robust import robust_scale, tukey_weights
 from .nuisance import NUISANCE_NAMES, gauss_markov_chain_precision, gauss_markov_precision
+from .observations import _eligible as _eligible_points, _search_opts
+from .options import DEFAULTS
 
 _ATT = (3, 4, 5)   # design columns dw, dphi, dk: an INS attitude error acts like them
 
@@ -126,23 +128,14 @@ def _columns(nodes: _Nodes, i: int, t, normal, A, sign: float) -> sp.csr_matrix:
 
 
 def _search(opts):
-    keys = ("max_distance", "max_edge", "normal", "k_plane", "max_roughness", "tilt_snr")
-    defaults = dict(max_distance=1.5, max_edge=6.0, normal="plane", k_plane=8, max_roughness=0.2, tilt_snr=3.0)
-    return {k: opts.get(k, defaults[k]) for k in keys}
+    """The point-patch search options of the calibration (its defaults where ``opts`` lacks one)."""
+    return _search_opts({**DEFAULTS, **opts})
 
 
 def _eligible(strip, opts) -> np.ndarray:
-    """Last returns not in ``exclude_classes`` (docs/calibration.md, *Decisions*)."""
-    keep = np.ones(strip.n, bool)
-    d = strip.dims
-    if opts.get("last_returns", True) and "return_number" in d and "number_of_returns" in d:
-        keep &= np.asarray(d["return_number"]) >= np.asarray(d["number_of_returns"])
-    excl = opts.get("exclude_classes", (4, 5, 7, 18))
-    if excl and "classification" in d:
-        keep &= ~np.isin(np.asarray(d["classification"]), list(excl))
-    if keep.sum() < 0.05 * strip.n:
-        keep[:] = True
-    return np.flatnonzero(keep)
+    """The calibration's eligible points (:func:`lidarcal.calibration.observations._eligible`:
+    last returns not in ``exclude_classes``; docs/calibration.md, *Decisions*)."""
+    return _eligible_points(strip, {**DEFAULTS, **opts})
 
 
 def _observations(corrected, times, elig, nodes, control, opts, points_per_pair, rng):
