@@ -168,41 +168,92 @@ class ShiftedTIN:
         ij = np.floor((q - lo) / cell).astype(np.int64)
         return np.clip(ij, 0, np.asarray(shape) - 1)
 
-    def _barycentric(self, tri, q):
-        P = self.points
-        p0, p1, p2 = P[tri[:, 0]], P[tri[:, 1]], P[tri[:, 2]]
-        a, b, d = p0 - p2, p1 - p2, q - p2
-        det = a[:, 0] * b[:, 1] - b[:, 0] * a[:, 1]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            c0 = (b[:, 1] * d[:, 0] - b[:, 0] * d[:, 1]) / det
-            c1 = (a[:, 0] * d[:, 1] - a[:, 1] * d[:, 0]) / det
-        return np.column_stack([c0, c1, 1.0 - c0 - c1])
+    def start(self, q) -> np.ndarray:
+        """The start grid's triangle for each point ``q`` (n, 2), already in the TIN's frame."""
+        return self._grid[tuple(self._cells(q, self._lo, self._cell, self._shape).T)].astype(np.int64)
 
     def find_simplex(self, xi, start=None) -> np.ndarray:
         """Index of the triangle holding each point (n, 2+) in the original frame, -1 outside.
         ``start`` (n,): a triangle near each point to walk from (-1: the start grid's), e.g.
         the one found for the same point in the previous iteration."""
         q = np.asarray(xi, float).reshape(-1, np.shape(xi)[-1])[:, :2] - self.shift
-        out = np.full(q.shape[0], -1, np.int64)
         if self.simplices.shape[0] == 0 or q.shape[0] == 0:
-            return out
-        act = np.arange(q.shape[0])
-        cur = self._grid[tuple(self._cells(q, self._lo, self._cell, self._shape).T)].astype(np.int64)
+            return np.full(q.shape[0], -1, np.int64)
+        cur = self.start(q)
         if start is not None:
             cur = np.where(start >= 0, start, cur)
-        for step in range(4 * self.simplices.shape[0] + 8):
-            c = self._barycentric(self.simplices[cur], q[act])
-            finite = np.all(np.isfinite(c), axis=1)
-            inside = finite & np.all(c >= -self.EPS, axis=1)
-            out[act[inside]] = cur[inside]
-            j = np.where(finite, np.argmin(np.where(np.isfinite(c), c, np.inf), axis=1), step % 3)
-            nxt = self.neighbors[cur, j]
-            go = ~inside & (nxt >= 0)
-            act, cur = act[go], nxt[go]
-            if act.size == 0:
-                break
-        return out
+        return _walk(self.points, self.simplices, self.neighbors, q, cur, self.EPS)
 
+
+def _barycentric(points, tri, q):
+    """Barycentric coordinates (n, 3) of the points ``q`` in the triangles ``tri`` (n, 3) of ``points``."""
+    p0, p1, p2 = points[tri[:, 0]], points[tri[:, 1]], points[tri[:, 2]]
+    a, b, d = p0 - p2, p1 - p2, q - p2
+    det = a[:, 0] * b[:, 1] - b[:, 0] * a[:, 1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        c0 = (b[:, 1] * d[:, 0] - b[:, 0] * d[:, 1]) / det
+        c1 = (a[:, 0] * d[:, 1] - a[:, 1] * d[:, 0]) / det
+    return np.column_stack([c0, c1, 1.0 - c0 - c1])
+
+
+def _walk(points, simplices, neighbors, q, cur, eps) -> np.ndarray:
+    """The visibility walk of :class:`ShiftedTIN` from the triangles ``cur`` (n,) to the one
+    holding each point ``q`` (n, 2, in the TIN's frame); -1 where it leaves through the hull.
+    A point's steps use its own triangles only, so it gets the same answer walked alone or
+    with others (:class:`TINBatch`)."""
+    out = np.full(q.shape[0], -1, np.int64)
+    act = np.arange(q.shape[0])
+    for step in range(4 * simplices.shape[0] + 8):
+        c = _barycentric(points, simplices[cur], q[act])
+        finite = np.all(np.isfinite(c), axis=1)
+        inside = finite & np.all(c >= -eps, axis=1)
+        out[act[inside]] = cur[inside]
+        j = np.where(finite, np.argmin(np.where(np.isfinite(c), c, np.inf), axis=1), step % 3)
+        nxt = neighbors[cur, j]
+        go = ~inside & (nxt >= 0)
+        act, cur = act[go], nxt[go]
+        if act.size == 0:
+            break
+    return out
+
+
+class TINBatch:
+    """The :class:`ShiftedTIN` of several tiles as one disjoint triangulation (vertex and
+    triangle indices offset tile by tile), so that the point location and patch search of all
+    their points run in one vectorised pass (:func:`point_to_patch_batch`) instead of a pass
+    per tile. A point keeps its own tile's frame (``shift``), start grid and triangles, so its
+    arithmetic, and its answer, are those of its tile's TIN alone. ``surfaces``: each tile's
+    TIN vertices in 3D (original frame), concatenated in ``surface``."""
+
+    EPS = ShiftedTIN.EPS
+
+    def __init__(self, tins: List[ShiftedTIN], surfaces: List[np.ndarray]):
+        self.tins = tins
+        self.pt_off = np.concatenate([[0], np.cumsum([t.points.shape[0] for t in tins])]).astype(np.int64)
+        self.tri_off = np.concatenate([[0], np.cumsum([t.simplices.shape[0] for t in tins])]).astype(np.int64)
+        self.points = np.concatenate([t.points for t in tins])
+        self.simplices = np.concatenate([t.simplices + o for t, o in zip(tins, self.pt_off)])
+        self.neighbors = np.concatenate([np.where(t.neighbors >= 0, t.neighbors + o, -1)
+                                         for t, o in zip(tins, self.tri_off)])
+        self.surface = np.concatenate(surfaces)
+        self.shift = np.array([t.shift for t in tins], float).reshape(-1, 2)
+
+    def find_simplex(self, xi, tile, start=None) -> np.ndarray:
+        """Triangle (batch index) holding each point ``xi`` (n, 2+) of the tiles ``tile`` (n,),
+        -1 outside; ``start`` (n,): batch triangles to walk from (-1: the tile's start grid)."""
+        q = np.asarray(xi, float)[:, :2] - self.shift[tile]
+        if q.shape[0] == 0 or self.simplices.shape[0] == 0:
+            return np.full(q.shape[0], -1, np.int64)
+        cur = np.full(q.shape[0], -1, np.int64) if start is None else np.array(start, np.int64)
+        need = np.flatnonzero(cur < 0)
+        if need.size:
+            need = need[np.argsort(tile[need], kind="stable")]
+            tn = tile[need]
+            cut = np.flatnonzero(np.diff(tn)) + 1
+            for rows in np.split(need, cut):
+                i = tile[rows[0]]
+                cur[rows] = self.tins[i].start(q[rows]) + self.tri_off[i]
+        return _walk(self.points, self.simplices, self.neighbors, q, cur, self.EPS)
 
 class TileSurface:
     """TIN and kd-tree of one tile's surface points, built once and reused by every iteration
@@ -328,68 +379,145 @@ def _best_triangle(tin, surface, p, simplex, max_edge):
 def point_to_patch(points: np.ndarray, surface: np.ndarray, *, max_distance: float = 1.0,
                    max_edge: float = 6.0, normal: str = "plane", k_plane: int = 8,
                    max_roughness: float = 0.2, tilt_snr: float = 3.0,
-                   tin: Optional[Delaunay] = None, tree: Optional[cKDTree] = None,
+                   tin: Optional[ShiftedTIN] = None, tree: Optional[cKDTree] = None,
                    plane_surface: Optional[np.ndarray] = None,
                    simplex_hint: Optional[np.ndarray] = None) -> Correspondences:
     """Habib Section 2.3.1 closest-patch correspondences of ``points`` (S1) on the TIN of ``surface`` (S2).
 
     Both arrays are (n, 3) in the same ground frame. Returns a :class:`Correspondences` with
     ``stats`` counting why candidates were dropped. No Python loop over points. ``tin``
-    (Delaunay of ``surface[:, :2]``) and ``tree`` (cKDTree of ``surface``) may be given to reuse
-    them across iterations. ``plane_surface`` (with ``normal='plane'``): a denser point set
-    of the same strip for the plane fits (``tree`` then indexes it), so the TIN may be built
-    on a thinned ``surface``. ``simplex_hint`` (n,) int64, with a :class:`ShiftedTIN`: the
-    triangles found for the same points by the previous call (-1 at first), where the point
-    location starts; updated in place (the calibration's iterations move the points by
-    millimetres).
+    (:class:`ShiftedTIN` of ``surface[:, :2]``) and ``tree`` (cKDTree of ``surface``) may be given
+    to reuse them across iterations. ``plane_surface`` (with ``normal='plane'``): a denser point
+    set of the same strip for the plane fits (``tree`` then indexes it), so the TIN may be built
+    on a thinned ``surface``. ``simplex_hint`` (n,) int64: the triangles found for the same
+    points by the previous call (-1 at first), where the point location starts; updated in
+    place (the calibration's iterations move the points by millimetres). The search of one
+    tile is :func:`point_to_patch_batch` of a batch of one.
     """
-    if normal not in NORMAL_MODES:
-        from .errors import InputError
-        raise InputError(f"normal={normal!r} is not one of {NORMAL_MODES}")
-    points = np.asarray(points, float).reshape(-1, 3)
-    surface = np.asarray(surface, float).reshape(-1, 3)
-    stats = {"candidates": int(points.shape[0])}
-    if points.shape[0] == 0 or surface.shape[0] < max(3, k_plane if normal == "plane" else 3):
-        stats["no_surface"] = int(points.shape[0])
-        return Correspondences.empty(stats)
-    if tin is None:
-        try:
-            tin = ShiftedTIN(surface[:, :2])
-        except (QhullError, ValueError):  # collinear or too few points
-            stats["no_surface"] = int(points.shape[0])
-            return Correspondences.empty(stats)
-    if simplex_hint is not None and isinstance(tin, ShiftedTIN):
-        # the triangles found for the same points last time: the walk starts there
-        simp0 = tin.find_simplex(points[:, :2], start=simplex_hint)
-        simplex_hint[:] = simp0
-    else:
-        simp0 = tin.find_simplex(points[:, :2])
-    outside = simp0 < 0
-    stats["outside_tin"] = int(outside.sum())
-    keep = np.flatnonzero(~outside)
-    p = points[keep]
-    tri_b, n_tri, d_tri, proj_b, good = _best_triangle(tin, surface, p, simp0[keep], max_edge)
+    return point_to_patch_batch([points], [surface], tins=[tin], trees=[tree], plane_surfaces=[plane_surface],
+                                hints=[simplex_hint], max_distance=max_distance, max_edge=max_edge,
+                                normal=normal, k_plane=k_plane, max_roughness=max_roughness,
+                                tilt_snr=tilt_snr)[0]
+
+
+def _live_tiles(points_list, surfaces, tins, min_surface):
+    """Per tile: the points and surface as (n, 3) floats, the TIN (built when missing) and its
+    stats; tiles without a usable surface get their (empty) result at once."""
+    pts, surfs, out, live = [], [], [], []
+    for i, (p, s) in enumerate(zip(points_list, surfaces)):
+        p = np.asarray(p, float).reshape(-1, 3)
+        s = np.asarray(s, float).reshape(-1, 3)
+        pts.append(p)
+        surfs.append(s)
+        stats = {"candidates": int(p.shape[0])}
+        tin = tins[i]
+        if p.shape[0] and s.shape[0] >= min_surface and tin is None:
+            try:
+                tin = tins[i] = ShiftedTIN(s[:, :2])
+            except (QhullError, ValueError):  # collinear or too few points
+                tin = None
+        if p.shape[0] == 0 or s.shape[0] < min_surface or tin is None:
+            stats["no_surface"] = int(p.shape[0])
+            out.append(Correspondences.empty(stats))
+            continue
+        out.append(stats)
+        live.append(i)
+    return pts, surfs, out, live
+
+
+def _counts(tile, mask, n):
+    """Per-tile counts of ``mask`` (ints, one per tile)."""
+    return np.bincount(tile[mask], minlength=n)
+
+
+def _locate(tb: "TINBatch", P, tile, surface, max_edge, start):
+    """Point location and closest valid triangle of each point (:func:`_best_triangle`), with the
+    second chance of a foot of the normal two triangles away."""
+    simp0 = tb.find_simplex(P, tile, start)
+    keep = np.flatnonzero(simp0 >= 0)
+    p = P[keep]
+    tri_b, n_tri, d_tri, proj_b, good = _best_triangle(tb, surface, p, simp0[keep], max_edge)
     fail = np.flatnonzero(~good)
     if fail.size:
         # second chance: the triangle under the projection onto the first candidate's plane
         # (steep or skinny triangles can put the foot of the normal two triangles away)
-        t0 = tin.simplices[simp0[keep][fail]]
+        t0 = tb.simplices[simp0[keep][fail]]
         v0 = surface[t0[:, 0]]
         n0 = _triangle_normals(v0, surface[t0[:, 1]], surface[t0[:, 2]])
         foot = p[fail] - np.einsum("ni,ni->n", p[fail] - v0, n0)[:, None] * n0
-        s2 = tin.find_simplex(foot[:, :2])
+        s2 = tb.find_simplex(foot[:, :2], tile[keep][fail])
         ok2 = s2 >= 0
         if ok2.any():
             sub = fail[ok2]
-            r = _best_triangle(tin, surface, p[sub], s2[ok2], max_edge)
+            r = _best_triangle(tb, surface, p[sub], s2[ok2], max_edge)
             tri_b[sub], n_tri[sub], d_tri[sub], proj_b[sub], good[sub] = r
-    stats["no_patch"] = int((~good).sum())
+    return simp0, keep, tri_b, n_tri, proj_b, good
+
+
+def _plane_patches(proj_b, tile_p, live, surfs, trees, plane_surfaces, k_plane):
+    """Least-squares planes (:func:`plane_fit`) through the ``k_plane`` points of each tile's
+    dense set nearest to each projection (one kd-tree query per tile, one batched fit)."""
+    dense = [surfs[i] if plane_surfaces[i] is None else np.asarray(plane_surfaces[i], float) for i in live]
+    off = np.concatenate([[0], np.cumsum([d.shape[0] for d in dense])]).astype(np.int64)
+    bounds = np.searchsorted(tile_p, np.arange(len(live) + 1))
+    nbr = np.empty((proj_b.shape[0], k_plane), np.int64)
+    for j, i in enumerate(live):
+        a, b = bounds[j], bounds[j + 1]
+        if a == b:
+            continue
+        tree = trees[i] if trees[i] is not None else cKDTree(dense[j])
+        _, nn = tree.query(proj_b[a:b], k=k_plane)
+        nbr[a:b] = np.reshape(nn, (b - a, k_plane)) + off[j]
+    return plane_fit(np.concatenate(dense)[nbr])
+
+
+def point_to_patch_batch(points_list, surfaces, *, tins=None, trees=None, plane_surfaces=None, hints=None,
+                         max_distance: float = 1.0, max_edge: float = 6.0, normal: str = "plane",
+                         k_plane: int = 8, max_roughness: float = 0.2,
+                         tilt_snr: float = 3.0) -> List[Correspondences]:
+    """:func:`point_to_patch` of several tiles at once: one vectorised pass over all their
+    points (:class:`TINBatch`) instead of one per tile. Each point is located, matched and
+    fitted with its own tile's TIN, kd-tree and frame only, so every tile's
+    :class:`Correspondences` is the one :func:`point_to_patch` gives for it alone, bit for bit.
+    Lists are per tile; ``tins``, ``trees``, ``plane_surfaces`` and ``hints`` may hold None."""
+    if normal not in NORMAL_MODES:
+        from .errors import InputError
+        raise InputError(f"normal={normal!r} is not one of {NORMAL_MODES}")
+    T = len(points_list)
+    tins = list(tins) if tins is not None else [None] * T
+    trees = list(trees) if trees is not None else [None] * T
+    plane_surfaces = list(plane_surfaces) if plane_surfaces is not None else [None] * T
+    hints = list(hints) if hints is not None else [None] * T
+    pts, surfs, out, live = _live_tiles(points_list, surfaces, tins, max(3, k_plane if normal == "plane" else 3))
+    if not live:
+        return out
+    L = len(live)
+    tb = TINBatch([tins[i] for i in live], [surfs[i] for i in live])
+    surface = tb.surface
+    n_pts = np.array([pts[i].shape[0] for i in live], np.int64)
+    p_off = np.concatenate([[0], np.cumsum(n_pts)])
+    P = np.concatenate([pts[i] for i in live])
+    tile = np.repeat(np.arange(L), n_pts)
+    start = None
+    if any(hints[i] is not None for i in live):
+        start = np.concatenate([np.where(hints[i] >= 0, hints[i] + tb.tri_off[j], -1) if hints[i] is not None
+                                else np.full(n_pts[j], -1, np.int64) for j, i in enumerate(live)])
+    simp0, keep, tri_b, n_tri, proj_b, good = _locate(tb, P, tile, surface, max_edge, start)
+    if start is not None:
+        local = np.where(simp0 >= 0, simp0 - tb.tri_off[tile], -1)
+        for j, i in enumerate(live):
+            if hints[i] is not None:
+                hints[i][:] = local[p_off[j]:p_off[j + 1]]
+    outside = _counts(tile, simp0 < 0, L)
+    no_patch = _counts(tile[keep], ~good, L)
     keep = keep[good]
-    p = p[good]
-    tri_b, n_tri, d_tri, proj_b = tri_b[good], n_tri[good], d_tri[good], proj_b[good]
+    tile_p = tile[keep]
+    p = P[keep]
+    tri_b, n_tri, proj_b = tri_b[good], n_tri[good], proj_b[good]
     # nearest vertex of the triangle = pseudo-conjugate point (Habib Fig. 2b)
     vd = _norm(surface[tri_b] - proj_b[:, None, :])
     idx_b = tri_b[np.arange(tri_b.shape[0]), np.argmin(vd, axis=1)]
+    extra = {}
     if normal == "triangle":
         anchor = surface[idx_b]
         nvec = n_tri
@@ -397,27 +525,39 @@ def point_to_patch(points: np.ndarray, surface: np.ndarray, *, max_distance: flo
         rough = np.zeros(p.shape[0])
         tilt_ok = np.ones(p.shape[0], bool)
     else:
-        dense = surface if plane_surface is None else np.asarray(plane_surface, float)
-        tree = cKDTree(dense) if tree is None else tree
-        _, nbr = tree.query(proj_b, k=k_plane)
-        anchor, nvec, rough, lam_mid = plane_fit(dense[nbr])
+        anchor, nvec, rough, lam_mid = _plane_patches(proj_b, tile_p, live, surfs, trees, plane_surfaces, k_plane)
         # snap statistically insignificant tilts to vertical (module docstring)
         tilt = np.hypot(nvec[:, 0], nvec[:, 1])
         sigma_tilt = rough / np.sqrt(k_plane * lam_mid)
         flat = tilt < tilt_snr * sigma_tilt
         nvec = nvec.copy()
         nvec[flat] = (0.0, 0.0, 1.0)
-        stats["snapped_vertical"] = int(flat.sum())
+        extra["snapped_vertical"] = _counts(tile_p, flat, L)
         distance = np.einsum("ni,ni->n", p - anchor, nvec)
         tilt_ok = rough <= max_roughness
-        stats["rough"] = int((~tilt_ok).sum())
+        extra["rough"] = _counts(tile_p, ~tilt_ok, L)
     far = np.abs(distance) > max_distance
-    stats["too_far"] = int((far & tilt_ok).sum())
+    too_far = _counts(tile_p, far & tilt_ok, L)
     sel = tilt_ok & ~far
-    stats["accepted"] = int(sel.sum())
-    return Correspondences(idx_a=keep[sel].astype(np.int64), idx_b=idx_b[sel].astype(np.int64),
-                           anchor=anchor[sel], normal=nvec[sel], distance=distance[sel],
-                           roughness=rough[sel], stats=stats)
+    accepted = _counts(tile_p, sel, L)
+    ts = tile_p[sel]
+    idx_a = keep[sel] - p_off[ts]
+    idx_b = idx_b[sel] - tb.pt_off[ts]
+    anchor, nvec, distance, rough = anchor[sel], nvec[sel], distance[sel], rough[sel]
+    cut = np.searchsorted(ts, np.arange(L + 1))
+    for j, i in enumerate(live):
+        stats = out[i]
+        stats["outside_tin"] = int(outside[j])
+        stats["no_patch"] = int(no_patch[j])
+        for key, v in extra.items():
+            stats[key] = int(v[j])
+        stats["too_far"] = int(too_far[j])
+        stats["accepted"] = int(accepted[j])
+        s = slice(cut[j], cut[j + 1])
+        out[i] = Correspondences(idx_a=idx_a[s].astype(np.int64), idx_b=idx_b[s].astype(np.int64),
+                                 anchor=anchor[s], normal=nvec[s], distance=distance[s], roughness=rough[s],
+                                 stats=stats)
+    return out
 
 
 @dataclass

@@ -205,18 +205,21 @@ def run_files(client, func, pairs, trajectory, **kwargs) -> list:
 _TILE_CACHES: dict = {}
 
 
-def _tile_task(token, inp, delta, scale, iteration, opts, P, xfull):
-    """One calibration tile task on a worker (:func:`lidarcal.calibration.observations.tile_sums`);
-    its TIN and kd-tree stay in this worker process for the next iterations."""
-    from .calibration.observations import _TileCache, tile_sums
+def _tile_task(token, inps, delta, scale, iteration, opts, P, xfull):
+    """A batch of calibration tile tasks on a worker
+    (:func:`lidarcal.calibration.observations.batch_tile_sums`); their TINs and kd-trees stay
+    in this worker process for the next iterations."""
+    from .calibration.observations import _TileCache, batch_tile_sums
     from .calibration.reduce import single_blas_thread
 
-    key = (token, inp.index)
-    cache = _TILE_CACHES.get(key)
-    if cache is None:
-        cache = _TILE_CACHES[key] = _TileCache()
+    caches = []
+    for inp in inps:
+        key = (token, inp.index)
+        if key not in _TILE_CACHES:
+            _TILE_CACHES[key] = _TileCache()
+        caches.append(_TILE_CACHES[key])
     with single_blas_thread():        # as the local run (calibration/reduce.py)
-        return tile_sums(inp, cache, delta, scale, iteration, opts, P, xfull)
+        return batch_tile_sums(inps, caches, delta, scale, iteration, opts, P, xfull)
 
 
 def _drop_tile_caches(token):
@@ -229,9 +232,10 @@ class CalibrationTiles:
 
     Once per calibration each task's input (:class:`lidarcal.calibration.observations.TileInput`:
     its points of the two strips, their geometry and nuisance nodes) is scattered to one worker
-    and the options are broadcast; each iteration submits one task per tile with ``delta``, the
-    scale and the nuisance vector (kilobytes). Tasks run where their input lives, so a tile's TIN
-    built in the first iteration is reused by the next ones. :meth:`results` yields the tasks'
+    and the options are broadcast. The tiles go in batches of consecutive tasks
+    (:func:`lidarcal.calibration.reduce.tile_batches`, one vectorised patch search each); each
+    iteration submits one task per batch with ``delta``, the scale and the nuisance vector
+    (kilobytes). Tasks run where their input lives, so a tile's TIN built in the first iteration is reused by the next ones. :meth:`results` yields the tasks'
     :class:`~lidarcal.calibration.observations.TileSums` in task-index order, which the caller
     adds in the fixed tree of :mod:`lidarcal.calibration.reduce` (the local run's tree)."""
 
@@ -241,7 +245,15 @@ class CalibrationTiles:
         self.client = client
         self.token = uuid.uuid4().hex
         self.P = int(P)
-        self.inputs = client.scatter(list(inputs), hash=False)
+        from .calibration.reduce import tile_batches
+
+        inputs = list(inputs)
+        try:
+            workers = max(1, sum(client.nthreads().values()))
+        except Exception:   # a client without workers yet
+            workers = 1
+        self.inputs = client.scatter([[inputs[k] for k in ks] for ks in tile_batches(len(inputs), workers)],
+                                     hash=False)
         self.opts = client.scatter(dict(opts), broadcast=True, hash=False)
 
     def results(self, delta, scale, iteration, xfull, cancel=None):
@@ -251,7 +263,11 @@ class CalibrationTiles:
 
         futs = [self.client.submit(_tile_task, self.token, f, delta, float(scale), int(iteration), self.opts,
                                    self.P, xfull, pure=False) for f in self.inputs]
-        yield from in_index_order(futs, cancel)
+        k = 0
+        for _, outs in in_index_order(futs, cancel):
+            for out in outs:
+                yield k, out
+                k += 1
 
     def close(self) -> None:
         try:

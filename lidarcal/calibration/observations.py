@@ -15,7 +15,7 @@ from scipy.spatial import cKDTree
 from ..adjustment import NormalEquations
 from ..robust import tukey_weights
 from ..biasmodel import PARAM_NAMES, correction, design_blocks
-from ..correspondence import TileSurface, point_to_patch
+from ..correspondence import TileSurface, point_to_patch, point_to_patch_batch
 
 from .nuisance import NUISANCE_NAMES  # noqa: F401  (order of the nuisance columns)
 
@@ -235,8 +235,14 @@ def tile_sums(inp: TileInput, cache: _TileCache, delta, scale, iteration, opts, 
     """One independent task: correspondences in one tile of one strip pair -> partial sums
     (Habib Eq. 11 along the patch normal; the weights of Eq. 30-33). The same on the local
     thread pool and on a Dask worker; ``cache`` keeps the tile's TIN and kd-tree between
-    iterations. None when the tile's S2 points cannot be triangulated."""
-    ga, gb = inp.geom_a, inp.geom_b
+    iterations. None when the tile's S2 points cannot be triangulated. The batch of one of
+    :func:`batch_tile_sums`."""
+    return batch_tile_sums([inp], [cache], delta, scale, iteration, opts, P, xfull)[0]
+
+
+def _search_points(inp: TileInput, cache: _TileCache, delta, opts):
+    """The tile's S1 points carried into S2's biased frame (``None`` when S2 cannot be
+    triangulated); builds the tile's TIN and kd-tree the first time."""
     surf = inp.xyz_b
     if cache.tin is None:
         # TIN on at most tin_points of S2 (about 4 per S1 point), plane fits on all of them
@@ -248,17 +254,39 @@ def tile_sums(inp: TileInput, cache: _TileCache, delta, scale, iteration, opts, 
         cache.build(surf, tin_idx)
     if cache.tin is False:
         return None
-    moved = bool(np.any(delta))
-    field_b = _linear_field(surf, correction(gb, delta)) if moved else (lambda p: 0.0)
+    if not np.any(delta):
+        return inp.xyz_a - 0.0 + 0.0
+    field_b = _linear_field(surf, correction(inp.geom_b, delta))
+    return inp.xyz_a - correction(inp.geom_a, delta) + field_b(inp.xyz_a)   # S1 corrected, in S2's frame
+
+
+def batch_tile_sums(inputs, caches, delta, scale, iteration, opts, P, xfull) -> list:
+    """:func:`tile_sums` of several tiles, their patch searches in one vectorised pass
+    (:func:`lidarcal.correspondence.point_to_patch_batch`, bit for bit the per-tile search);
+    the partial sums stay per tile, so the reduction and the results do not depend on how
+    the tiles are batched. Returns one ``TileSums`` or None per input, in order."""
+    search = [_search_points(inp, c, delta, opts) for inp, c in zip(inputs, caches)]
+    live = [k for k, s in enumerate(search) if s is not None]
+    for k in live:
+        c = caches[k]
+        if getattr(c, "hint", None) is None or c.hint.shape[0] != search[k].shape[0]:
+            c.hint = np.full(search[k].shape[0], -1, np.int64)
+    plane = opts["normal"] == "plane"
+    cors = point_to_patch_batch(
+        [search[k] for k in live], [inputs[k].xyz_b[caches[k].tin_idx] for k in live],
+        tins=[caches[k].tin for k in live], trees=[caches[k].tree for k in live],
+        plane_surfaces=[inputs[k].xyz_b if plane else None for k in live],
+        hints=[caches[k].hint for k in live], **_search_opts(opts))
+    out = [None] * len(inputs)
+    for k, cor in zip(live, cors):
+        out[k] = _tile_equations(inputs[k], caches[k], cor, delta, scale, iteration, opts, P, xfull)
+    return out
+
+
+def _tile_equations(inp: TileInput, cache: _TileCache, cor, delta, scale, iteration, opts, P, xfull) -> TileSums:
+    """The partial normal equations of one tile's correspondences ``cor`` (Habib Eq. 11)."""
+    ga, gb = inp.geom_a, inp.geom_b
     pa_b = inp.xyz_a
-    ca = correction(ga, delta) if moved else 0.0
-    search = pa_b - ca + field_b(pa_b)   # S1 corrected, carried into S2's biased frame
-    hint = getattr(cache, "hint", None)
-    if hint is None or hint.shape[0] != search.shape[0]:
-        hint = cache.hint = np.full(search.shape[0], -1, np.int64)
-    cor = point_to_patch(search, surf[cache.tin_idx], tin=cache.tin, tree=cache.tree,
-                         plane_surface=surf if opts["normal"] == "plane" else None, simplex_hint=hint,
-                         **_search_opts(opts))
     ia = cor.idx_a
     ib = cache.tin_idx[cor.idx_b]
     AA = design_blocks(ga, ia)      # Habib Eq. 8, or the full attitude (calibration/attitude.py)

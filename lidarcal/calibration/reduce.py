@@ -130,3 +130,13 @@ def in_index_order(futures: list, cancel=None):
         for f in futures:
             if f is not None:
                 f.cancel()
+
+
+def tile_batches(n: int, workers: int, per_worker: int = 4, largest: int = 64) -> list:
+    """Consecutive runs of the task indices ``0..n-1``, about ``per_worker`` runs per worker and
+    at most ``largest`` tasks each: the tile tasks one call of
+    :func:`lidarcal.calibration.observations.batch_tile_sums` (one vectorised patch search)
+    handles. A batch's results are those of its tasks one by one, so the batching changes the
+    speed only (docs/scale.md *Calibration on Dask*)."""
+    size = max(1, min(int(largest), -(-int(n) // max(1, int(workers) * int(per_worker)))))
+    return [range(a, min(a + size, n)) for a in range(0, int(n), size)]

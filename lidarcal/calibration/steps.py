@@ -33,8 +33,8 @@ from ..trajectory import point_geometry
 from . import attitude
 from .nuisance import NUISANCE_NAMES
 from .observations import (_choose_tiles, _control_task, _eligible, _Pair, _StripData, _TileCache, TileInput,
-                           slim_geometry, tile_sums)
-from .reduce import TreeSum, in_index_order, single_blas_thread
+                           slim_geometry, batch_tile_sums)
+from .reduce import TreeSum, in_index_order, single_blas_thread, tile_batches
 
 log = logging.getLogger(__name__)
 M = len(PARAM_NAMES)
@@ -254,14 +254,20 @@ class Workspace:
             yield from self._remote.results(delta, scale, it, xfull, cancel)
             return
 
-        def task(k):
-            return tile_sums(self.tile_input(k), self.caches[k], delta, scale, it, self.opts, self.P, xfull)
+        def task(ks):
+            return batch_tile_sums([self.tile_input(k) for k in ks], [self.caches[k] for k in ks], delta, scale,
+                                   it, self.opts, self.P, xfull)
 
+        workers = max(1, int(self.opts["workers"]))
         blas = single_blas_thread().__enter__()
-        ex = cf.ThreadPoolExecutor(max_workers=max(1, int(self.opts["workers"])))
-        futs = [ex.submit(task, k) for k in range(len(self.tasks))]
+        ex = cf.ThreadPoolExecutor(max_workers=workers)
+        futs = [ex.submit(task, ks) for ks in tile_batches(len(self.tasks), workers)]
         try:
-            yield from in_index_order(futs, cancel)
+            k = 0
+            for _, outs in in_index_order(futs, cancel):
+                for out in outs:
+                    yield k, out
+                    k += 1
         finally:
             ex.shutdown(wait=True)
             blas.__exit__(None, None, None)
