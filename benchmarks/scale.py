@@ -286,6 +286,17 @@ def measure(op: str, folder: Path, out: Path, chunk: int):
     return child.get("seconds", dt), ru.ru_maxrss / 1024.0, None
 
 
+def _in_child(func, *args) -> None:
+    """Run ``func(*args)`` in a fresh interpreter (multiprocessing's spawn) and wait for it."""
+    import multiprocessing as mp
+
+    p = mp.get_context("spawn").Process(target=func, args=args)
+    p.start()
+    p.join()
+    if p.exitcode:
+        raise SystemExit(f"{func.__name__}{args} failed (exit {p.exitcode})")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sizes", default="1,4,16", help="millions of points, comma-separated (default 1,4,16)")
@@ -325,11 +336,15 @@ def main(argv=None) -> int:
           f"{'B/pt':>6s} {'CPU s':>7s} {'CPU x rw':>8s}")
     for size in sizes:
         n = int(round(size * 1e6))
-        folder = make_data(root / f"{size:g}M", n)
+        folder = root / f"{size:g}M"
+        # the data are made in a child process: a child inherits its parent's peak resident
+        # set (Linux keeps ru_maxrss across fork and exec), so a mission simulated here would
+        # set the floor of every measured peak
+        _in_child(make_data, folder, n)
         if any(o in ("calibrate", "read2") for o in ops):
-            make_line2(folder, n)
+            _in_child(make_line2, folder, n)
         if any(o in ("read6", "calibrate6", "calibrate6_dask") for o in ops):
-            make_mission6(root)
+            _in_child(make_mission6, root)
         make_calibration(folder / "calibration.json")
         base = {}
         cpu = {}

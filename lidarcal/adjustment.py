@@ -156,9 +156,12 @@ class NormalEquations:
             ne.clusters = {(group, int(lab)): (Nc[i], bc[i]) for i, lab in enumerate(labels)}
             if resid is not None:
                 wr = w * np.asarray(resid, float).reshape(-1)
-                C = sp.csr_matrix((wr, (inv, np.arange(l.size))), shape=(nc, l.size))
-                S = C @ g
-                S = S.toarray() if sp.issparse(S) else np.asarray(S)
+                if sparse:
+                    C = sp.csr_matrix((wr, (inv, np.arange(l.size))), shape=(nc, l.size))
+                    S = (C @ g).toarray()
+                else:
+                    # the sums of the sparse product (each cluster's rows in index order), dense
+                    S = np.add.reduceat(wr[order][:, None] * g[order], starts, axis=0)
                 ne.scores = {(group, int(lab)): S[i] for i, lab in enumerate(labels)}
         ne.groups[group] = GroupStats(int(l.size), float(np.sum(l * l)), gm.T @ l, gm.T @ gm)
         if a2 is not None:

@@ -132,7 +132,7 @@ def in_index_order(futures: list, cancel=None):
                 f.cancel()
 
 
-def tile_batches(n: int, workers: int, per_worker: int = 4, largest: int = 64) -> list:
+def tile_batches(n: int, workers: int, per_worker: int = 4, largest: int = 16) -> list:
     """Consecutive runs of the task indices ``0..n-1``, about ``per_worker`` runs per worker and
     at most ``largest`` tasks each: the tile tasks one call of
     :func:`lidarcal.calibration.observations.batch_tile_sums` (one vectorised patch search)
