@@ -119,7 +119,9 @@ class ShiftedTIN:
       tile, kept for all iterations). :meth:`find_simplex` walks instead (a visibility walk,
       vectorised over the points: into the neighbour opposite the most negative barycentric
       coordinate; it terminates on a Delaunay triangulation), from a triangle at a vertex of
-      the point's cell of a coarse grid; a point is in a triangle when its barycentric
+      the point's cell of a coarse grid (or the triangle found for the same point in the last
+      iteration); locating each cell's centre first shortens the first walk but cost more
+      than it saved (issue 16: 4 of the 15 ms a tile took to build); a point is in a triangle when its barycentric
       coordinates are >= -1e-12 (scipy: 100 machine epsilons), and outside (-1) when the walk
       leaves through the hull.
     """
@@ -155,13 +157,7 @@ class ShiftedTIN:
         elif empty.any():
             idx = ndimage.distance_transform_edt(empty, return_distances=False, return_indices=True)
             grid = grid[idx[0], idx[1]]
-        self._lo, self._cell, self._shape, self._grid = lo, cell, shape, grid
-        # then the triangle holding each cell's centre, where there is one: a point then
-        # starts within half a cell of its triangle
-        ci, cj = np.meshgrid(np.arange(shape[0]), np.arange(shape[1]), indexing="ij")
-        centres = lo + (np.column_stack([ci.ravel(), cj.ravel()]) + 0.5) * cell
-        hold = self.find_simplex(centres + self.shift).reshape(grid.shape)
-        self._grid = np.where(hold >= 0, hold, grid).astype(np.int32)
+        self._lo, self._cell, self._shape, self._grid = lo, cell, shape, grid.astype(np.int32)
 
     @staticmethod
     def _cells(q, lo, cell, shape):
@@ -593,12 +589,17 @@ def tile_groups(xy: np.ndarray, origin, tile_size: float):
 
 def make_tiles(xy_a: np.ndarray, xy_b: np.ndarray, tile_size: float = 250.0,
                margin: float = 10.0, min_points: int = 10, origin=None, groups_a=None,
-               groups_b=None) -> List[Tile]:
+               groups_b=None, select=None) -> List[Tile]:
     """Split the overlap of two point sets into square tiles (independent tasks).
 
     Only tiles holding at least ``min_points`` of both sets are returned. The loop is over
     tiles, never over points. ``groups_a``/``groups_b`` (from :func:`tile_groups` with the same
-    ``origin`` and ``tile_size``) avoid regrouping a strip for every pair.
+    ``origin`` and ``tile_size``) avoid regrouping a strip for every pair. ``select``: a
+    function of the list of tiles returning the ones to keep (the calibration's choice of a
+    few tiles per pair); it sees every tile's ``idx_a`` and receives the tiles before their
+    ``idx_b`` is gathered, which is then done for the kept ones only (the same tiles and
+    points as selecting afterwards: a tile whose own square holds ``min_points`` of S2 is
+    kept whatever its margin holds).
     """
     xy_a = np.asarray(xy_a, float)[:, :2]
     xy_b = np.asarray(xy_b, float)[:, :2]
@@ -609,10 +610,8 @@ def make_tiles(xy_a: np.ndarray, xy_b: np.ndarray, tile_size: float = 250.0,
     origin = np.asarray(origin, float)
     ga = groups_a if groups_a is not None else tile_groups(xy_a, origin, tile_size)
     gb = groups_b if groups_b is not None else tile_groups(xy_b, origin, tile_size)
-    tiles = []
-    for key, ia in sorted(ga.items()):
-        if ia.size < min_points or key not in gb:
-            continue
+
+    def gather(key):
         cand = [gb[(key[0] + i, key[1] + j)] for i in (-1, 0, 1) for j in (-1, 0, 1)
                 if (key[0] + i, key[1] + j) in gb]
         ib = np.concatenate(cand)
@@ -621,10 +620,25 @@ def make_tiles(xy_a: np.ndarray, xy_b: np.ndarray, tile_size: float = 250.0,
         b = xy_b[ib]
         m = ((b[:, 0] >= x0 - margin) & (b[:, 0] < x0 + tile_size + margin)
              & (b[:, 1] >= y0 - margin) & (b[:, 1] < y0 + tile_size + margin))
-        ib = np.sort(ib[m])
-        if ib.size < min_points:
+        return np.sort(ib[m])
+
+    tiles = []
+    for key, ia in sorted(ga.items()):
+        if ia.size < min_points or key not in gb:
             continue
+        ib = None
+        if gb[key].size < min_points or select is None:
+            ib = gather(key)
+            if ib.size < min_points:
+                continue
+        x0 = origin[0] + key[0] * tile_size
+        y0 = origin[1] + key[1] * tile_size
         tiles.append(Tile(key, (x0, y0, x0 + tile_size, y0 + tile_size), ia, ib))
+    if select is not None:
+        tiles = select(tiles)
+        for t in tiles:
+            if t.idx_b is None:
+                t.idx_b = gather(t.key)
     return tiles
 
 

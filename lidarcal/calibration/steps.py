@@ -91,8 +91,8 @@ def plan_pairs_and_tiles(strips, trajectory, control, pairs, opts, rng, cancel=N
             skipped.append((a, b, frac))
             continue
         tiles = make_tiles(strips[a].xyz, strips[b].xyz, opts["tile_size"], margin=opts["max_edge"],
-                           min_points=20, origin=origin, groups_a=_groups(a), groups_b=_groups(b))
-        tiles = _choose_tiles(tiles, opts, rng)
+                           min_points=20, origin=origin, groups_a=_groups(a), groups_b=_groups(b),
+                           select=lambda t: _choose_tiles(t, opts, rng))
         if not tiles:
             skipped.append((a, b, frac))
             continue
