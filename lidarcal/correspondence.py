@@ -339,16 +339,33 @@ def _inside_impl(p, v0, v1, v2, tol):
 def plane_fit(points_nbr: np.ndarray):
     """Least-squares planes of (n, k, 3) neighbourhoods: centroid, unit normal (z >= 0),
     roughness (RMS residual, corrected for the 3 fitted parameters) and the middle eigenvalue
-    (spread of the neighbourhood along its shorter in-plane axis, m^2)."""
+    (spread of the neighbourhood along its shorter in-plane axis, m^2).
+
+    The eigen-decomposition of the 3 x 3 scatter matrices is closed form
+    (:func:`lidarcal.radiometry.normals.smallest_eigenvector`, tested against
+    ``np.linalg.eigh``; about 6 times faster on these stacks, and the estimates on the 6-strip
+    mission of docs/scale.md move by 1e-9 sigma). Collinear points give a finite normal with a
+    zero middle eigenvalue, which the tilt test snaps vertical, as with ``eigh``. Decision:
+    where no eigenvector exists (coincident points), the normal is vertical and the roughness
+    infinite, so the patch is rejected as rough instead of yielding NaN."""
+    from .radiometry.normals import smallest_eigenvector
+
     k = points_nbr.shape[1]
     centroid = points_nbr.mean(axis=1)
     d = points_nbr - centroid[:, None, :]
-    cov = np.einsum("nki,nkj->nij", d, d) / k
-    evals, evecs = np.linalg.eigh(cov)
-    normal = evecs[:, :, 0]
-    normal = normal * np.where(normal[:, 2:3] < 0, -1.0, 1.0)
-    rough = np.sqrt(np.maximum(evals[:, 0], 0.0) * k / max(k - 3, 1))
-    return centroid, normal, rough, np.maximum(evals[:, 1], 1e-12)
+    dx, dy, dz = d[..., 0], d[..., 1], d[..., 2]
+
+    def moment(a, b):
+        return np.add.reduce(a * b, axis=1) / k
+
+    normal, (_, lam_mid, lam_min) = smallest_eigenvector(moment(dx, dx), moment(dx, dy), moment(dx, dz),
+                                                         moment(dy, dy), moment(dy, dz), moment(dz, dz))
+    rough = np.sqrt(np.maximum(lam_min, 0.0) * k / max(k - 3, 1))
+    bad = ~np.all(np.isfinite(normal), axis=1)
+    if bad.any():
+        normal[bad] = (0.0, 0.0, 1.0)
+        rough[bad] = np.inf
+    return centroid, normal, rough, np.maximum(lam_mid, 1e-12)
 
 
 def _best_triangle(tin, surface, p, simplex, max_edge):

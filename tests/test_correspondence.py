@@ -70,6 +70,31 @@ def test_plane_fit_exact():
     np.testing.assert_allclose(rough, 0, atol=1e-7)
 
 
+def test_plane_fit_matches_eigh_and_rejects_degenerate_neighbourhoods():
+    """The closed-form eigen-decomposition of plane_fit against np.linalg.eigh on rough,
+    tilted neighbourhoods at map coordinates; degenerate ones give finite normals."""
+    rng = np.random.default_rng(3)
+    n, k = 2000, 8
+    xy = rng.uniform(-1.5, 1.5, (n, k, 2)) + [501220.0, 5455250.0]
+    tilt = rng.normal(0, 0.3, (n, 1, 2))
+    z = 40.0 + np.sum(tilt * (xy - xy.mean(axis=1, keepdims=True)), axis=-1) + rng.normal(0, 0.05, (n, k))
+    nb = np.concatenate([xy, z[..., None]], axis=-1)
+    cen, nrm, rough, lam = plane_fit(nb)
+    d = nb - nb.mean(axis=1, keepdims=True)
+    w, v = np.linalg.eigh(np.einsum("nki,nkj->nij", d, d) / k)
+    ref = v[:, :, 0] * np.where(v[:, 2:3, 0] < 0, -1.0, 1.0)
+    np.testing.assert_allclose(nrm, ref, atol=1e-9)
+    np.testing.assert_allclose(rough, np.sqrt(np.maximum(w[:, 0], 0) * k / (k - 3)), rtol=1e-8, atol=1e-12)
+    np.testing.assert_allclose(lam, w[:, 1], rtol=1e-10)
+    line = np.zeros((3, k, 3))
+    line[..., 0] = np.arange(k)          # collinear: no plane
+    line[2] = 7.0                        # coincident points
+    _, n2, r2, lam2 = plane_fit(line)
+    assert np.all(np.isfinite(n2))
+    assert np.all(lam2[:2] <= 1e-12)      # no in-plane spread: the tilt test snaps it vertical
+    assert np.isinf(r2[2])                # no plane at all: rejected as rough
+
+
 def test_tiles_cover_the_overlap_once():
     a = _plane_cloud(20000, extent=300.0)
     b = _plane_cloud(20000, extent=300.0, seed=9) + [150, 0, 0]
