@@ -266,6 +266,7 @@ class TileSurface:
         self.tin_idx = None
         self.tree2 = None   # optional 2D kd-tree (the calibration's control tiles)
         self.hint = None    # optional: the triangles last found for the calibration's S1 points
+        self.memo = None    # optional: their plane-fit neighbours (NeighbourMemo)
         if surf is not None:
             self.build(surf, tin_idx)
 
@@ -467,9 +468,48 @@ def _locate(tb: "TINBatch", P, tile, surface, max_edge, start):
     return simp0, keep, tri_b, n_tri, proj_b, good
 
 
-def _plane_patches(proj_b, tile_p, live, surfs, trees, plane_surfaces, k_plane):
+class NeighbourMemo:
+    """The ``k`` nearest dense points last found for each of a tile's S1 points, where they were
+    searched from (``at``) and how far that point may move before the set can change
+    (``slack``: half the gap between the k-th and the (k+1)-th distance; by the triangle
+    inequality no other point can come nearer than one of the set while the query point moves
+    less than that). The calibration's iterations move the points by millimetres, so most
+    kd-tree queries are skipped, and the answer is the one a query would give."""
+
+    def __init__(self, n: int, k: int):
+        self.nbr = np.zeros((n, k), np.int32)
+        self.at = np.zeros((n, 3))
+        self.slack = np.full(n, -1.0)
+
+
+def _neighbours(tree, dense, q, k, memo, ids):
+    """Indices (sorted) of the ``k`` points of ``dense`` nearest to ``q``; with ``memo`` (a
+    :class:`NeighbourMemo`, ``ids`` the S1 points' indices) queries only the points that moved
+    more than their slack."""
+    if memo is None:
+        _, nn = tree.query(q, k=k)
+        return np.sort(np.reshape(nn, (q.shape[0], k)), axis=1)
+    out = memo.nbr[ids].astype(np.int64)
+    moved = _norm(q - memo.at[ids])
+    redo = np.flatnonzero(~(moved < memo.slack[ids]))
+    if redo.size:
+        kk = min(k + 1, dense.shape[0])
+        dd, nn = tree.query(q[redo], k=kk)
+        dd, nn = np.reshape(dd, (redo.size, kk)), np.reshape(nn, (redo.size, kk))
+        fresh = np.sort(nn[:, :k], axis=1)
+        out[redo] = fresh
+        r = ids[redo]
+        memo.nbr[r] = fresh
+        memo.at[r] = q[redo]
+        memo.slack[r] = (dd[:, k] - dd[:, k - 1]) * (0.5 * (1.0 - 1e-9)) if kk > k else np.inf
+    return out
+
+
+def _plane_patches(proj_b, tile_p, ids, live, surfs, trees, plane_surfaces, k_plane, memos):
     """Least-squares planes (:func:`plane_fit`) through the ``k_plane`` points of each tile's
-    dense set nearest to each projection (one kd-tree query per tile, one batched fit)."""
+    dense set nearest to each projection (one kd-tree query per tile, one batched fit). The
+    neighbours are taken in index order, so a fit does not depend on the order a query
+    returns them in."""
     dense = [surfs[i] if plane_surfaces[i] is None else np.asarray(plane_surfaces[i], float) for i in live]
     off = np.concatenate([[0], np.cumsum([d.shape[0] for d in dense])]).astype(np.int64)
     bounds = np.searchsorted(tile_p, np.arange(len(live) + 1))
@@ -479,20 +519,21 @@ def _plane_patches(proj_b, tile_p, live, surfs, trees, plane_surfaces, k_plane):
         if a == b:
             continue
         tree = trees[i] if trees[i] is not None else cKDTree(dense[j])
-        _, nn = tree.query(proj_b[a:b], k=k_plane)
-        nbr[a:b] = np.reshape(nn, (b - a, k_plane)) + off[j]
+        nbr[a:b] = _neighbours(tree, dense[j], proj_b[a:b], k_plane, memos[i], ids[a:b]) + off[j]
     return plane_fit(np.concatenate(dense)[nbr])
 
 
 def point_to_patch_batch(points_list, surfaces, *, tins=None, trees=None, plane_surfaces=None, hints=None,
-                         max_distance: float = 1.0, max_edge: float = 6.0, normal: str = "plane",
+                         memos=None, max_distance: float = 1.0, max_edge: float = 6.0, normal: str = "plane",
                          k_plane: int = 8, max_roughness: float = 0.2,
                          tilt_snr: float = 3.0) -> List[Correspondences]:
     """:func:`point_to_patch` of several tiles at once: one vectorised pass over all their
     points (:class:`TINBatch`) instead of one per tile. Each point is located, matched and
     fitted with its own tile's TIN, kd-tree and frame only, so every tile's
     :class:`Correspondences` is the one :func:`point_to_patch` gives for it alone, bit for bit.
-    Lists are per tile; ``tins``, ``trees``, ``plane_surfaces`` and ``hints`` may hold None."""
+    Lists are per tile; ``tins``, ``trees``, ``plane_surfaces``, ``hints`` and ``memos`` (a
+    :class:`NeighbourMemo` per tile, kept by the caller between calls on the same points) may
+    hold None."""
     if normal not in NORMAL_MODES:
         from .errors import InputError
         raise InputError(f"normal={normal!r} is not one of {NORMAL_MODES}")
@@ -501,6 +542,7 @@ def point_to_patch_batch(points_list, surfaces, *, tins=None, trees=None, plane_
     trees = list(trees) if trees is not None else [None] * T
     plane_surfaces = list(plane_surfaces) if plane_surfaces is not None else [None] * T
     hints = list(hints) if hints is not None else [None] * T
+    memos = list(memos) if memos is not None else [None] * T
     pts, surfs, out, live = _live_tiles(points_list, surfaces, tins, max(3, k_plane if normal == "plane" else 3))
     if not live:
         return out
@@ -538,7 +580,8 @@ def point_to_patch_batch(points_list, surfaces, *, tins=None, trees=None, plane_
         rough = np.zeros(p.shape[0])
         tilt_ok = np.ones(p.shape[0], bool)
     else:
-        anchor, nvec, rough, lam_mid = _plane_patches(proj_b, tile_p, live, surfs, trees, plane_surfaces, k_plane)
+        anchor, nvec, rough, lam_mid = _plane_patches(proj_b, tile_p, keep - p_off[tile_p], live, surfs, trees,
+                                                      plane_surfaces, k_plane, memos)
         # snap statistically insignificant tilts to vertical (module docstring)
         tilt = np.hypot(nvec[:, 0], nvec[:, 1])
         sigma_tilt = rough / np.sqrt(k_plane * lam_mid)

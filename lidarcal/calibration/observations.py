@@ -15,7 +15,7 @@ from scipy.spatial import cKDTree
 from ..adjustment import NormalEquations
 from ..robust import tukey_weights
 from ..biasmodel import PARAM_NAMES, correction, design_blocks
-from ..correspondence import TileSurface, point_to_patch, point_to_patch_batch
+from ..correspondence import NeighbourMemo, TileSurface, point_to_patch, point_to_patch_batch
 
 from .nuisance import NUISANCE_NAMES  # noqa: F401  (order of the nuisance columns)
 
@@ -271,12 +271,14 @@ def batch_tile_sums(inputs, caches, delta, scale, iteration, opts, P, xfull) -> 
         c = caches[k]
         if getattr(c, "hint", None) is None or c.hint.shape[0] != search[k].shape[0]:
             c.hint = np.full(search[k].shape[0], -1, np.int64)
+            c.memo = NeighbourMemo(search[k].shape[0], int(opts["k_plane"]))
     plane = opts["normal"] == "plane"
     cors = point_to_patch_batch(
         [search[k] for k in live], [inputs[k].xyz_b[caches[k].tin_idx] for k in live],
         tins=[caches[k].tin for k in live], trees=[caches[k].tree for k in live],
         plane_surfaces=[inputs[k].xyz_b if plane else None for k in live],
-        hints=[caches[k].hint for k in live], **_search_opts(opts))
+        hints=[caches[k].hint for k in live], memos=[caches[k].memo if plane else None for k in live],
+        **_search_opts(opts))
     out = [None] * len(inputs)
     for k, cor in zip(live, cors):
         out[k] = _tile_equations(inputs[k], caches[k], cor, delta, scale, iteration, opts, P, xfull)
