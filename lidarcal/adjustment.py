@@ -75,6 +75,29 @@ class GroupStats:
         return float(np.sqrt(max(ss, 0.0) / self.count))
 
 
+def _cluster_sums(inv, nc, gm, gwm, l, g, wr, sparse):
+    """Per cluster (``inv``: each pair's cluster, 0..nc-1): ``(N_j, b_j)`` of the bias columns
+    and, with the weighted residuals ``wr``, the scores ``sum w r g`` on all columns (rows of
+    ``S``). One small matrix product per cluster on its rows (contiguous when the pairs come
+    in time order, as the calibration's do)."""
+    import scipy.sparse as sp
+
+    order = None if np.all(inv[1:] >= inv[:-1]) else np.argsort(inv, kind="stable")
+    if order is not None:
+        inv, gm, gwm, l = inv[order], gm[order], gwm[order], l[order]
+        g = g[order]
+        wr = None if wr is None else wr[order]
+    cut = np.searchsorted(inv, np.arange(nc + 1))
+    out = []
+    S = None if wr is None else np.zeros((nc, g.shape[1]))
+    for j in range(nc):
+        s = slice(cut[j], cut[j + 1])
+        out.append((gwm[s].T @ gm[s], gwm[s].T @ l[s]))
+        if wr is not None:
+            S[j] = (sp.csr_matrix(wr[s]) @ g[s]).toarray().ravel() if sparse else wr[s] @ g[s]
+    return out, S
+
+
 @dataclass
 class NormalEquations:
     """Additive partial sums of the modified least squares (Habib Eq. 25, 28).
@@ -146,22 +169,10 @@ class NormalEquations:
             ne.Nx = np.asarray(g.T @ aw).reshape(P, M)
         if cluster is not None:
             labels, inv = np.unique(np.asarray(cluster), return_inverse=True)
-            nc = labels.size
-            # per-cluster sums without a point loop: sort by label and reduce segments
-            order = np.argsort(inv, kind="stable")
-            starts = np.searchsorted(inv[order], np.arange(nc))
-            outer = gwm[order][:, :, None] * gm[order][:, None, :]
-            Nc = np.add.reduceat(outer, starts, axis=0)
-            bc = np.add.reduceat(gwm[order] * l[order][:, None], starts, axis=0)
-            ne.clusters = {(group, int(lab)): (Nc[i], bc[i]) for i, lab in enumerate(labels)}
-            if resid is not None:
-                wr = w * np.asarray(resid, float).reshape(-1)
-                if sparse:
-                    C = sp.csr_matrix((wr, (inv, np.arange(l.size))), shape=(nc, l.size))
-                    S = (C @ g).toarray()
-                else:
-                    # the sums of the sparse product (each cluster's rows in index order), dense
-                    S = np.add.reduceat(wr[order][:, None] * g[order], starts, axis=0)
+            wr = None if resid is None else w * np.asarray(resid, float).reshape(-1)
+            sums, S = _cluster_sums(inv, labels.size, gm, gwm, l, g, wr, sparse)
+            ne.clusters = {(group, int(lab)): v for lab, v in zip(labels, sums)}
+            if wr is not None:
                 ne.scores = {(group, int(lab)): S[i] for i, lab in enumerate(labels)}
         ne.groups[group] = GroupStats(int(l.size), float(np.sum(l * l)), gm.T @ l, gm.T @ gm)
         if a2 is not None:

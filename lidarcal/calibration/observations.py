@@ -212,21 +212,33 @@ def expand(ne: NormalEquations, cols: np.ndarray, P: int) -> NormalEquations:
 def _local_nuisances(g, gA, gB, normal, nodes_a, nodes_b, ia, ib):
     """The design rows with the nuisance columns of the nodes these pairs touch only (dense):
     the columns of :func:`_nuisance_block` (S1 with sign +1, S2 with -1), the same values.
-    Returns ``(G, cols)``: (n, 8 + 6 x nodes) and the global column of each."""
+    Returns ``(G, cols)``: (n, 8 + 6 x nodes) and the global column of each. A node's six
+    columns are the sum, in the order S1 before, S1 after, S2 before, S2 after, of the terms
+    of the pairs interpolated from it (the others add an exact zero)."""
     na = [nodes_a[0][ia], nodes_a[1][ia], nodes_a[2][ia]]
     nb = [nodes_b[0][ib], nodes_b[1][ib], nodes_b[2][ib]]
     touched = np.unique(np.concatenate([na[0], na[1], nb[0], nb[1]]))
     n = g.shape[0]
-    G = np.zeros((n, M + 6 * touched.size))
+    G = np.empty((n, M + 6 * touched.size))
     G[:, :M] = g
-    r = np.arange(n)[:, None]
-    c = np.arange(6)
+    terms = []
     for (node, node1, f1), gs, sign in ((na, gA, 1.0), (nb, gB, -1.0)):
-        eff = np.column_stack([normal, gs[:, _NUI_COLS[0]], gs[:, _NUI_COLS[1]], gs[:, _NUI_COLS[2]]]) * sign
-        j0 = M + 6 * np.searchsorted(touched, node)
-        j1 = M + 6 * np.searchsorted(touched, node1)
-        G[r, j0[:, None] + c] += eff * (1.0 - f1)[:, None]
-        G[r, j1[:, None] + c] += eff * f1[:, None]
+        eff = np.empty((n, 6))
+        eff[:, :3] = normal
+        eff[:, 3:] = gs[:, _NUI_COLS[0]:_NUI_COLS[2] + 1]
+        if sign < 0:
+            eff = -eff
+        terms += [(node, eff * (1.0 - f1)[:, None]), (node1, eff * f1[:, None])]
+    for t, node in enumerate(touched):
+        block = G[:, M + 6 * t:M + 6 * t + 6]
+        block[:] = 0.0
+        for nodes, v in terms:
+            hit = nodes == node
+            if hit.all():
+                block += v
+            elif hit.any():
+                block[hit] += v[hit]
+    c = np.arange(6)
     cols = np.concatenate([np.arange(M), (M + 6 * touched[:, None] + c).ravel()])
     return G, cols
 
