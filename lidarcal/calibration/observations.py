@@ -187,26 +187,54 @@ class TileSums:
         """The normal equations on all ``P`` unknowns (zeros outside ``cols``)."""
         return expand(self.ne, self.cols, P)
 
+    def partial(self) -> "PartialSums":
+        return PartialSums(self.cols, self.ne)
 
-def expand(ne: NormalEquations, cols: np.ndarray, P: int) -> NormalEquations:
-    """``ne`` summed on the unknowns ``cols`` placed among all ``P`` unknowns: the same sums
-    as if the columns outside ``cols`` (all zero in these pairs) had been carried along."""
-    if cols.size == P:
+
+def expand(ne: NormalEquations, cols: np.ndarray, P: int, into: Optional[np.ndarray] = None) -> NormalEquations:
+    """``ne`` summed on the unknowns ``cols`` placed among all ``P`` unknowns (or among the
+    sorted unknowns ``into``, a superset of ``cols``): the same sums as if the columns outside
+    ``cols`` (all zero in these pairs) had been carried along."""
+    size = P if into is None else into.size
+    if cols.size == size:
         return ne
-    N = np.zeros((P, P))
-    N[np.ix_(cols, cols)] = ne.N
-    b = np.zeros(P)
-    b[cols] = ne.b
+    pos = cols if into is None else np.searchsorted(into, cols)
+    N = np.zeros((size, size))
+    N[np.ix_(pos, pos)] = ne.N
+    b = np.zeros(size)
+    b[pos] = ne.b
     Nx = None
     if ne.Nx is not None:
-        Nx = np.zeros((P, M))
-        Nx[cols] = ne.Nx
+        Nx = np.zeros((size, M))
+        Nx[pos] = ne.Nx
     scores = {}
     for key, v in ne.scores.items():
-        z = np.zeros(P)
-        z[cols] = v
+        z = np.zeros(size)
+        z[pos] = v
         scores[key] = z
     return NormalEquations(N, b, ne.lpl, ne.q, ne.clusters, ne.groups, ne.R, scores, Nx)
+
+
+@dataclass
+class PartialSums:
+    """A partial sum of tile tasks' normal equations on the unknowns ``cols`` (sorted) they
+    touch: what :class:`lidarcal.calibration.reduce.TreeSum` adds. Two are added on the union
+    of their columns, each first placed there with zeros (:func:`expand`), so every sum is the
+    one of the (P, P) matrices, bit for bit, at a fraction of the cost: a tile touches about
+    40 of the P unknowns, and only the partial sums near the root of the tree grow to P."""
+
+    cols: np.ndarray
+    ne: NormalEquations
+
+    def __add__(self, other: "PartialSums") -> "PartialSums":
+        if np.array_equal(self.cols, other.cols):
+            return PartialSums(self.cols, self.ne + other.ne)
+        cols = np.union1d(self.cols, other.cols)
+        return PartialSums(cols, expand(self.ne, self.cols, 0, cols) + expand(other.ne, other.cols, 0, cols))
+
+    def full(self, P: int) -> NormalEquations:
+        """The normal equations on all ``P`` unknowns (zeros outside ``cols``)."""
+        return expand(self.ne, self.cols, P)
 
 
 def _local_nuisances(g, gA, gB, normal, nodes_a, nodes_b, ia, ib):

@@ -303,15 +303,14 @@ def iteration_sums(ws: Workspace, it: int, n_iter: int, delta, scale, xfull, pro
         if out is None:
             acc.push(None)
             continue
-        acc.push(out.full(ws.P))
+        acc.push(out.partial())
         resid_all.append(out.resid)
         betas.append(out.beta)
         ps = pair_stats[tasks[k][0].name]
         for key, v in out.stats.items():
             ps[key] = ps.get(key, 0) + v
     ne_total = acc.result()
-    if ne_total is None:
-        ne_total = NormalEquations()
+    ne_total = NormalEquations() if ne_total is None else ne_total.full(ws.P)
     ctrl_info = None
     if ws.control_xyz is not None:
         corr = [correction(d.geom, delta) for d in data]  # A delta per used point (Habib Eq. 13)
