@@ -34,6 +34,34 @@ def test_streaming_tree_is_the_level_tree():
     assert TreeSum().result() is None
 
 
+def test_partial_sums_on_touched_unknowns_equal_the_full_sums():
+    """The tree of compact partial sums (each on the unknowns its tiles touch) gives the bytes
+    of the tree of (P, P) matrices: the same additions, the zeros left out."""
+    from lidarcal.adjustment import NormalEquations
+    from lidarcal.calibration.observations import TileSums
+    from lidarcal.calibration.reduce import TreeSum
+
+    r = np.random.default_rng(11)
+    P = 8 + 6 * 12
+    full, part = TreeSum(), TreeSum()
+    for k in range(45):
+        nodes = np.sort(r.choice(12, size=r.integers(1, 4), replace=False))
+        cols = np.concatenate([np.arange(8), (8 + 6 * nodes[:, None] + np.arange(6)).ravel()])
+        n = int(r.integers(5, 40))
+        g = r.normal(size=(n, cols.size)) * 10.0 ** r.integers(-3, 3)
+        ne = NormalEquations.from_pairs(g, r.normal(size=n), r.uniform(0.5, 2, n), r.integers(0, 3, n) + k // 4,
+                                        "p", a2=r.uniform(size=(n, 8)), resid=r.normal(size=n),
+                                        a_full=g[:, :8].copy())
+        ts = TileSums(cols, ne, np.zeros(0), {}, np.zeros(0))
+        full.push(None if k == 7 else ts.full(P))      # a task without a result: neutral
+        part.push(None if k == 7 else ts.partial())
+    a, b = full.result(), part.result().full(P)
+    assert np.array_equal(a.N, b.N) and np.array_equal(a.b, b.b) and np.array_equal(a.Nx, b.Nx)
+    assert a.scores.keys() == b.scores.keys()
+    assert all(np.array_equal(a.scores[key], b.scores[key]) for key in a.scores)
+    assert a.lpl == b.lpl and a.q == b.q and np.array_equal(a.R, b.R)
+
+
 def test_shifted_tin_keeps_every_point_and_finds_scipys_triangles():
     """qhull at map coordinates (5e6 m) silently leaves points out of the TIN ("coplanar" after
     the lift); the shifted TIN is the Delaunay of the same points near the origin, and its walk

@@ -152,3 +152,36 @@ def test_neighbour_memo_gives_the_query_answer_as_points_move():
         ref = np.sort(tree.query(q, k=8)[1], axis=1)
         np.testing.assert_array_equal(got, ref)
     assert reused > 500            # small moves were answered from the memo
+
+
+@pytest.mark.parametrize("mode", ["triangle", "plane"])
+def test_batch_search_is_each_tiles_search_bit_for_bit(mode):
+    """point_to_patch_batch over tiles in different frames (map coordinates, a rough and a
+    degenerate tile among them) returns each tile's point_to_patch answer exactly, and
+    leaves the same walk hints."""
+    from lidarcal.correspondence import ShiftedTIN, point_to_patch_batch
+
+    rng = np.random.default_rng(8)
+    pts, surfs, tins, hints1, hints2 = [], [], [], [], []
+    for i in range(5):
+        s = _plane_cloud(1500, slope=(0.1 * i, -0.05 * i), noise=0.03 * (i == 2), seed=10 + i, extent=40.0)
+        s[:, :2] += [501_000.0 + 37.0 * i, 5_455_000.0 - 11.0 * i]
+        p = s[rng.choice(s.shape[0], 300, replace=False)] + rng.normal(0, [0.3, 0.3, 0.05], (300, 3))
+        if i == 4:
+            p = p[:0]                         # a tile without S1 points
+        pts.append(p)
+        surfs.append(s)
+        tins.append(ShiftedTIN(s[:, :2]))
+        hints1.append(np.full(p.shape[0], -1, np.int64))
+        hints2.append(np.full(p.shape[0], -1, np.int64))
+    for _ in range(2):                        # the second pass starts from the hints
+        batch = point_to_patch_batch(pts, surfs, tins=tins, hints=hints2, normal=mode, max_distance=0.5)
+        for i in range(5):
+            one = point_to_patch(pts[i], surfs[i], tin=tins[i], simplex_hint=hints1[i], normal=mode,
+                                 max_distance=0.5)
+            assert one.stats == batch[i].stats
+            for f in ("idx_a", "idx_b", "anchor", "normal", "distance", "roughness"):
+                assert np.array_equal(getattr(one, f), getattr(batch[i], f)), (i, f)
+            assert np.array_equal(hints1[i], hints2[i])
+        pts = [p + [0.002, -0.001, 0.0] for p in pts]
+    assert sum(c.n for c in batch) > 800
