@@ -182,14 +182,15 @@ class ShiftedTIN:
 
 
 def _barycentric(points, tri, q):
-    """Barycentric coordinates (n, 3) of the points ``q`` in the triangles ``tri`` (n, 3) of ``points``."""
+    """Barycentric coordinates ``(c0, c1, c2)`` (each (n,)) of the points ``q`` in the triangles
+    ``tri`` (n, 3) of ``points``."""
     p0, p1, p2 = points[tri[:, 0]], points[tri[:, 1]], points[tri[:, 2]]
     a, b, d = p0 - p2, p1 - p2, q - p2
     det = a[:, 0] * b[:, 1] - b[:, 0] * a[:, 1]
     with np.errstate(divide="ignore", invalid="ignore"):
         c0 = (b[:, 1] * d[:, 0] - b[:, 0] * d[:, 1]) / det
         c1 = (a[:, 0] * d[:, 1] - a[:, 1] * d[:, 0]) / det
-    return np.column_stack([c0, c1, 1.0 - c0 - c1])
+    return c0, c1, 1.0 - c0 - c1
 
 
 def _walk(points, simplices, neighbors, q, cur, eps) -> np.ndarray:
@@ -200,11 +201,16 @@ def _walk(points, simplices, neighbors, q, cur, eps) -> np.ndarray:
     out = np.full(q.shape[0], -1, np.int64)
     act = np.arange(q.shape[0])
     for step in range(4 * simplices.shape[0] + 8):
-        c = _barycentric(points, simplices[cur], q[act])
-        finite = np.all(np.isfinite(c), axis=1)
-        inside = finite & np.all(c >= -eps, axis=1)
+        c0, c1, c2 = _barycentric(points, simplices[cur], q[act])
+        f0, f1, f2 = np.isfinite(c0), np.isfinite(c1), np.isfinite(c2)
+        finite = f0 & f1 & f2
+        inside = finite & (c0 >= -eps) & (c1 >= -eps) & (c2 >= -eps)
         out[act[inside]] = cur[inside]
-        j = np.where(finite, np.argmin(np.where(np.isfinite(c), c, np.inf), axis=1), step % 3)
+        # the neighbour opposite the most negative coordinate (the first of equal ones)
+        c0, c1, c2 = np.where(f0, c0, np.inf), np.where(f1, c1, np.inf), np.where(f2, c2, np.inf)
+        j = np.where(c1 < c0, 1, 0)
+        j = np.where(c2 < np.minimum(c0, c1), 2, j)
+        j = np.where(finite, j, step % 3)
         nxt = neighbors[cur, j]
         go = ~inside & (nxt >= 0)
         act, cur = act[go], nxt[go]
@@ -303,8 +309,16 @@ def _cross(a, b):
 
 
 def _norm(x, keepdims=False):
-    """``np.linalg.norm(x, axis=-1)`` (the same sum of squares and square root)."""
-    return np.sqrt(np.add.reduce(x * x, axis=-1, keepdims=keepdims))
+    """``np.linalg.norm(x, axis=-1)`` of (..., 3) arrays: the same sum of squares, in the same
+    order, and square root, without the slow reduction over a length-3 axis."""
+    x0, x1, x2 = x[..., 0], x[..., 1], x[..., 2]
+    out = np.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
+    return out[..., None] if keepdims else out
+
+
+def _dot(a, b):
+    """``einsum('...i,...i', a, b)`` of (..., 3) arrays, component by component."""
+    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
 
 
 def _triangle_normals(v0, v1, v2):
@@ -324,11 +338,7 @@ def _inside(p, v0, v1, v2, tol=1e-9):
 
 def _inside_impl(p, v0, v1, v2, tol):
     e0, e1, ep = v1 - v0, v2 - v0, p - v0
-    d00 = np.einsum("...i,...i", e0, e0)
-    d01 = np.einsum("...i,...i", e0, e1)
-    d11 = np.einsum("...i,...i", e1, e1)
-    d20 = np.einsum("...i,...i", ep, e0)
-    d21 = np.einsum("...i,...i", ep, e1)
+    d00, d01, d11, d20, d21 = _dot(e0, e0), _dot(e0, e1), _dot(e1, e1), _dot(ep, e0), _dot(ep, e1)
     den = d00 * d11 - d01 * d01
     with np.errstate(invalid="ignore", divide="ignore"):
         v = (d11 * d20 - d01 * d21) / den

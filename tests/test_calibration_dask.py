@@ -76,6 +76,7 @@ def test_shifted_tin_keeps_every_point_and_finds_scipys_triangles():
         if grid:
             xy = np.unique(np.round(xy * 2.0) / 2.0, axis=0)
         tin = ShiftedTIN(xy)
+        from lidarcal.correspondence import _barycentric
         assert np.unique(tin.simplices).size == xy.shape[0]
         ref = Delaunay(xy - tin.shift)
         assert {tuple(s) for s in np.sort(tin.simplices, 1)} == {tuple(s) for s in np.sort(ref.simplices, 1)}
@@ -85,7 +86,7 @@ def test_shifted_tin_keeps_every_point_and_finds_scipys_triangles():
         assert np.array_equal(s >= 0, s_ref >= 0)
         for k in np.flatnonzero(s != s_ref):      # only ties: both triangles hold the point
             for t in (s[k], s_ref[k]):
-                assert np.all(tin._barycentric(tin.simplices[[t]], q[[k]] - tin.shift) >= -1e-9)
+                assert np.all(np.array(_barycentric(tin.points, tin.simplices[[t]], q[[k]] - tin.shift)) >= -1e-9)
         assert np.mean(s == s_ref) > 0.97
 
 
