@@ -273,6 +273,7 @@ class TileSurface:
         self.tree2 = None   # optional 2D kd-tree (the calibration's control tiles)
         self.hint = None    # optional: the triangles last found for the calibration's S1 points
         self.memo = None    # optional: their plane-fit neighbours (NeighbourMemo)
+        self.field = None   # optional: the calibration's linear correction field of the tile
         if surf is not None:
             self.build(surf, tin_idx)
 

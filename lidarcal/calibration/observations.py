@@ -59,6 +59,18 @@ _TileCache = TileSurface
 
 
 
+def _field_operator(xyz, geom):
+    """The least-squares linear field of the S2 correction ``A_B delta`` over a tile as a linear
+    operator of ``delta`` (the correction of Habib Eq. 8 is linear in the biases, so the fit
+    of :func:`_linear_field` is ``coef = F delta``, the same plane to rounding): ``(mu, F)``
+    with ``F`` (4, 3, 8), computed once per tile instead of fitting again every iteration."""
+    mu = xyz.mean(axis=0)
+    X = np.column_stack([np.ones(xyz.shape[0]), xyz - mu])
+    A = design_blocks(geom).reshape(xyz.shape[0], 24)
+    F, *_ = np.linalg.lstsq(X, A, rcond=None)
+    return mu, F.reshape(4, 3, 8)
+
+
 def _linear_field(xyz, values):
     """Least-squares fit ``values ~ c0 + C (xyz - mean)``; returns a function of xyz."""
     mu = xyz.mean(axis=0)
@@ -296,8 +308,12 @@ def _search_points(inp: TileInput, cache: _TileCache, delta, opts):
         return None
     if not np.any(delta):
         return inp.xyz_a - 0.0 + 0.0
-    field_b = _linear_field(surf, correction(inp.geom_b, delta))
-    return inp.xyz_a - correction(inp.geom_a, delta) + field_b(inp.xyz_a)   # S1 corrected, in S2's frame
+    if getattr(cache, "field", None) is None:
+        cache.field = _field_operator(surf, inp.geom_b)
+    mu, F = cache.field
+    coef = F @ np.asarray(delta, float)                  # (4, 3): the fit of A_B delta over the tile
+    pa = inp.xyz_a
+    return pa - correction(inp.geom_a, delta) + (coef[0] + (pa - mu) @ coef[1:])   # S1 corrected, in S2's frame
 
 
 def batch_tile_sums(inputs, caches, delta, scale, iteration, opts, P, xfull) -> list:
@@ -353,7 +369,8 @@ def _tile_equations(inp: TileInput, cache: _TileCache, cor, delta, scale, iterat
     w = np.full(l.size, 1.0 / scale ** 2)
     if opts["robust"] and iteration > 0 and resid.size:
         w *= tukey_weights(resid - np.median(resid), scale)
-    a2 = ((AA - AB) ** 2).sum(axis=1)
+    dA = AA - AB
+    a2 = dA[:, 0] * dA[:, 0] + dA[:, 1] * dA[:, 1] + dA[:, 2] * dA[:, 2]   # ((AA - AB) ** 2).sum(axis=1)
     if not opts["dr_from_strips"]:
         a2[:, 6] = 0.0
     ne = NormalEquations.from_pairs(g, l, w, cluster, inp.group, a2=a2,
