@@ -642,7 +642,20 @@ def _group(cells: np.ndarray):
     """Map (n, 2) integer cells to {cell: sorted indices} without a loop over points."""
     if cells.shape[0] == 0:
         return {}
-    order = np.lexsort((cells[:, 1], cells[:, 0]))
+    c0, c1 = cells[:, 0], cells[:, 1]
+    lo0, lo1 = int(c0.min()), int(c1.min())
+    span1 = int(c1.max()) - lo1 + 1
+    if (int(c0.max()) - lo0 + 1) * span1 < 2 ** 62:
+        # one int64 key in (row, column) order; a stable sort keeps each cell's indices sorted
+        key = (c0 - lo0) * span1 + (c1 - lo1)
+        order = np.argsort(key, kind="stable")
+        sk = key[order]
+        brk = np.flatnonzero(sk[1:] != sk[:-1]) + 1
+        starts = np.concatenate([[0], brk])
+        stops = np.concatenate([brk, [sk.size]])
+        first = order[starts]
+        return {(int(c0[i]), int(c1[i])): order[a:b] for i, a, b in zip(first, starts, stops)}
+    order = np.lexsort((c1, c0))
     sc = cells[order]
     brk = np.flatnonzero(np.any(np.diff(sc, axis=0) != 0, axis=1)) + 1
     starts = np.concatenate([[0], brk])
@@ -719,12 +732,26 @@ def overlap_fraction(xy_a: np.ndarray, xy_b: np.ndarray, cell: float = 10.0) -> 
     xy_b = np.asarray(xy_b, float)[:, :2]
     if xy_a.shape[0] == 0 or xy_b.shape[0] == 0:
         return 0.0
-    origin = np.minimum(xy_a.min(axis=0), xy_b.min(axis=0))
-
-    def cells(xy):
-        c = np.floor((xy - origin) / cell).astype(np.int64)
-        return np.unique(c[:, 0] * 10_000_019 + c[:, 1])
-
-    a, b = cells(xy_a), cells(xy_b)
+    origin = np.minimum(_col_min(xy_a), _col_min(xy_b))
+    ca = [np.floor((xy_a[:, j] - origin[j]) / cell).astype(np.int64) for j in (0, 1)]
+    cb = [np.floor((xy_b[:, j] - origin[j]) / cell).astype(np.int64) for j in (0, 1)]
+    n0 = int(max(ca[0].max(), cb[0].max())) + 1
+    n1 = int(max(ca[1].max(), cb[1].max())) + 1
+    if n0 * n1 <= 50_000_000:
+        # the occupied cells as bitmaps (the same sets as np.unique of the cell codes)
+        ga = np.zeros(n0 * n1, bool)
+        gb = np.zeros(n0 * n1, bool)
+        ga[ca[0] * n1 + ca[1]] = True
+        gb[cb[0] * n1 + cb[1]] = True
+        na, nb, both = int(np.count_nonzero(ga)), int(np.count_nonzero(gb)), int(np.count_nonzero(ga & gb))
+        return both / max(1, min(na, nb))
+    a = np.unique(ca[0] * 10_000_019 + ca[1])
+    b = np.unique(cb[0] * 10_000_019 + cb[1])
     both = np.intersect1d(a, b, assume_unique=True).size
     return both / max(1, min(a.size, b.size))
+
+
+def _col_min(xy) -> np.ndarray:
+    """``xy.min(axis=0)`` of (n, 2) points, column by column (the same values, faster on strided
+    arrays)."""
+    return np.array([xy[:, 0].min(), xy[:, 1].min()])

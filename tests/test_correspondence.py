@@ -185,3 +185,24 @@ def test_batch_search_is_each_tiles_search_bit_for_bit(mode):
             assert np.array_equal(hints1[i], hints2[i])
         pts = [p + [0.002, -0.001, 0.0] for p in pts]
     assert sum(c.n for c in batch) > 800
+
+
+def test_overlap_fraction_and_groups_match_their_definitions():
+    """The bitmap count of occupied cells and the one-key grouping against plain set logic."""
+    from lidarcal.correspondence import _group
+
+    rng = np.random.default_rng(4)
+    a = rng.uniform(0, 900, (5000, 2)) + [501_000.0, 5_455_000.0]
+    b = rng.uniform(300, 1300, (4000, 2)) + [501_000.0, 5_455_000.0]
+    for far in (0.0, 3e6):                    # the second one is too wide for a bitmap
+        bb = b + [far, 0.0]
+        o = np.minimum(a.min(axis=0), bb.min(axis=0))
+        sa = {tuple(c) for c in np.floor((a - o) / 10.0).astype(int)}
+        sb = {tuple(c) for c in np.floor((bb - o) / 10.0).astype(int)}
+        assert overlap_fraction(a, bb) == len(sa & sb) / min(len(sa), len(sb))
+    cells = rng.integers(-3, 4, (2000, 2))
+    g = _group(cells)
+    assert list(g) == sorted(g)
+    for key, idx in g.items():
+        assert np.array_equal(idx, np.flatnonzero((cells[:, 0] == key[0]) & (cells[:, 1] == key[1])))
+    assert sum(v.size for v in g.values()) == cells.shape[0]

@@ -60,7 +60,7 @@ def plan_pairs_and_tiles(strips, trajectory, control, pairs, opts, rng, cancel=N
     comes from the strips' mean headings k (docs/conventions.md Section 1)."""
     n = len(strips)
     given = parse_pairs(pairs, n)
-    thin = [s.xyz[:: max(1, s.n // 200_000), :2] for s in strips]
+    thin = [np.ascontiguousarray(s.xyz[:: max(1, s.n // 200_000), :2]) for s in strips]
     cand = given if given is not None else [(a, b) for a in range(n) for b in range(a + 1, n)]
     headings, crabs, pitches = [], [], []
     for s in strips:
@@ -74,7 +74,7 @@ def plan_pairs_and_tiles(strips, trajectory, control, pairs, opts, rng, cancel=N
             pitches.append(float(np.degrees(np.mean(trajectory.attitude(s.gps_time[sub])[1]))))
     pair_list: List[_Pair] = []
     skipped = []
-    origin = np.min([s.xyz[:, :2].min(axis=0) for s in strips], axis=0)
+    origin = np.min([[s.xyz[:, 0].min(), s.xyz[:, 1].min()] for s in strips], axis=0)
     groups = {}
     elig = [_eligible(s, opts) for s in strips]
 
