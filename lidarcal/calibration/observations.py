@@ -269,14 +269,18 @@ def _local_nuisances(g, gA, gB, normal, nodes_a, nodes_b, ia, ib):
         if sign < 0:
             eff = -eff
         terms += [(node, eff * (1.0 - f1)[:, None]), (node1, eff * f1[:, None])]
+    ranges = [(int(nodes.min()), int(nodes.max())) if n else (0, -1) for nodes, _ in terms]
     for t, node in enumerate(touched):
         block = G[:, M + 6 * t:M + 6 * t + 6]
         block[:] = 0.0
-        for nodes, v in terms:
-            hit = nodes == node
-            if hit.all():
+        for (nodes, v), (lo, hi) in zip(terms, ranges):
+            if node < lo or node > hi:
+                continue
+            if lo == hi:
                 block += v
-            elif hit.any():
+                continue
+            hit = nodes == node
+            if hit.any():
                 block[hit] += v[hit]
     c = np.arange(6)
     cols = np.concatenate([np.arange(M), (M + 6 * touched[:, None] + c).ravel()])
