@@ -339,24 +339,52 @@ def batch_tile_sums(inputs, caches, delta, scale, iteration, opts, P, xfull) -> 
         plane_surfaces=[inputs[k].xyz_b if plane else None for k in live],
         hints=[caches[k].hint for k in live], memos=[caches[k].memo if plane else None for k in live],
         **_search_opts(opts))
+    if not live:
+        return [None] * len(inputs)
+    rows = _pair_rows([inputs[k] for k in live], [caches[k] for k in live], cors)
     out = [None] * len(inputs)
-    for k, cor in zip(live, cors):
-        out[k] = _tile_equations(inputs[k], caches[k], cor, delta, scale, iteration, opts, P, xfull)
+    for k, cor, r in zip(live, cors, rows):
+        out[k] = _tile_equations(inputs[k], cor, r, delta, scale, iteration, opts, P, xfull)
     return out
 
 
-def _tile_equations(inp: TileInput, cache: _TileCache, cor, delta, scale, iteration, opts, P, xfull) -> TileSums:
-    """The partial normal equations of one tile's correspondences ``cor`` (Habib Eq. 11)."""
-    ga, gb = inp.geom_a, inp.geom_b
-    pa_b = inp.xyz_a
-    ia = cor.idx_a
-    ib = cache.tin_idx[cor.idx_b]
-    AA = design_blocks(ga, ia)      # Habib Eq. 8, or the full attitude (calibration/attitude.py)
-    AB = design_blocks(gb, ib)
-    gA = np.einsum("nij,ni->nj", AA, cor.normal)
-    gB = np.einsum("nij,ni->nj", AB, cor.normal)
+def _concat_geometry(geoms):
+    """One geometry holding the points of ``geoms`` (the same type, their fields joined)."""
+    kw = {}
+    for f in fields(geoms[0]):
+        vals = [getattr(g, f.name) for g in geoms]
+        kw[f.name] = None if vals[0] is None else np.concatenate(vals)
+    return type(geoms[0])(**kw)
+
+
+def _pair_rows(inputs, caches, cors):
+    """Per tile, what its pairs contribute row by row (Habib Eq. 11 along the patch normal):
+    ``(ia, ib, gA, gB, l, a2)``, ``gA``/``gB`` the design rows ``A^T n`` of the S1 point and
+    of the pseudo-conjugate S2 vertex, ``l`` the biased discrepancy along n, ``a2`` the
+    squared column norms of ``A_A - A_B``. Computed for the batch's tiles at once (every row
+    only from its own point, so each tile's rows are those computed for it alone)."""
+    ia = [cor.idx_a for cor in cors]
+    ib = [c.tin_idx[cor.idx_b] for c, cor in zip(caches, cors)]
+    ga = _concat_geometry([geometry_rows(inp.geom_a, r) for inp, r in zip(inputs, ia)])
+    gb = _concat_geometry([geometry_rows(inp.geom_b, r) for inp, r in zip(inputs, ib)])
+    normal = np.concatenate([cor.normal for cor in cors])
+    AA = design_blocks(ga)          # Habib Eq. 8, or the full attitude (calibration/attitude.py)
+    AB = design_blocks(gb)
+    gA = np.einsum("nij,ni->nj", AA, normal)
+    gB = np.einsum("nij,ni->nj", AB, normal)
+    pa = np.concatenate([inp.xyz_a[r] for inp, r in zip(inputs, ia)])
+    l = np.einsum("ni,ni->n", pa - np.concatenate([cor.anchor for cor in cors]), normal)
+    dA = AA - AB
+    a2 = dA[:, 0] * dA[:, 0] + dA[:, 1] * dA[:, 1] + dA[:, 2] * dA[:, 2]   # ((AA - AB) ** 2).sum(axis=1)
+    cut = np.concatenate([[0], np.cumsum([r.size for r in ia])])
+    return [(ia[j], ib[j], gA[a:b], gB[a:b], l[a:b], a2[a:b]) for j, (a, b) in enumerate(zip(cut[:-1], cut[1:]))]
+
+
+def _tile_equations(inp: TileInput, cor, rows, delta, scale, iteration, opts, P, xfull) -> TileSums:
+    """The partial normal equations of one tile's correspondences ``cor`` (Habib Eq. 11) from
+    their rows (:func:`_pair_rows`)."""
+    ia, ib, gA, gB, l, a2 = rows
     g = gA - gB                                                      # Habib Eq. 11, along n
-    l = np.einsum("ni,ni->n", pa_b[ia] - cor.anchor, cor.normal)     # biased discrepancy along n
     a_full = g.copy()
     if not opts["dr_from_strips"]:
         # The range bias is estimated from the control only, but its effect on the strip
@@ -373,13 +401,12 @@ def _tile_equations(inp: TileInput, cache: _TileCache, cor, delta, scale, iterat
     w = np.full(l.size, 1.0 / scale ** 2)
     if opts["robust"] and iteration > 0 and resid.size:
         w *= tukey_weights(resid - np.median(resid), scale)
-    dA = AA - AB
-    a2 = dA[:, 0] * dA[:, 0] + dA[:, 1] * dA[:, 1] + dA[:, 2] * dA[:, 2]   # ((AA - AB) ** 2).sum(axis=1)
     if not opts["dr_from_strips"]:
+        a2 = a2.copy()
         a2[:, 6] = 0.0
     ne = NormalEquations.from_pairs(g, l, w, cluster, inp.group, a2=a2,
                                     resid=resid if P > M else None, a_full=a_full)
-    return TileSums(cols, ne, resid, cor.stats, ga.beta[ia])
+    return TileSums(cols, ne, resid, cor.stats, inp.geom_a.beta[ia])
 
 
 def _pair_tile_task(sa: _StripData, sb: _StripData, ca, cb, tile, cache: _TileCache, group,
