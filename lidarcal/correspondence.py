@@ -390,9 +390,9 @@ def _best_triangle(tin, surface, p, simplex, max_edge):
     tri = tin.simplices[candc]                       # (n, 4, 3)
     v0, v1, v2 = surface[tri[..., 0]], surface[tri[..., 1]], surface[tri[..., 2]]
     nrm = _triangle_normals(v0, v1, v2)
-    dist = np.einsum("nci,nci->nc", p[:, None, :] - v0, nrm)
+    dist = _dot(p[:, None, :] - v0, nrm)
     proj = p[:, None, :] - dist[..., None] * nrm
-    edge = np.maximum.reduce([_norm(v1 - v0), _norm(v2 - v1), _norm(v0 - v2)])
+    edge = np.maximum(np.maximum(_norm(v1 - v0), _norm(v2 - v1)), _norm(v0 - v2))
     ok = valid & _inside(proj, v0, v1, v2) & (edge <= max_edge) & np.isfinite(dist)
     score = np.where(ok, np.abs(dist), np.inf)
     best = np.argmin(score, axis=1)
