@@ -6,7 +6,7 @@ Decisions: docs/calibration.md (*Decisions where the paper is silent*).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 from typing import Optional
 
 import numpy as np
@@ -200,53 +200,97 @@ class TileSums:
         return expand(self.ne, self.cols, P)
 
     def partial(self) -> "PartialSums":
-        return PartialSums(self.cols, self.ne)
+        return PartialSums.of(self.cols, self.ne)
 
 
-def expand(ne: NormalEquations, cols: np.ndarray, P: int, into: Optional[np.ndarray] = None) -> NormalEquations:
-    """``ne`` summed on the unknowns ``cols`` placed among all ``P`` unknowns (or among the
-    sorted unknowns ``into``, a superset of ``cols``): the same sums as if the columns outside
-    ``cols`` (all zero in these pairs) had been carried along."""
-    size = P if into is None else into.size
-    if cols.size == size:
+def expand(ne: NormalEquations, cols: np.ndarray, P: int) -> NormalEquations:
+    """``ne`` summed on the unknowns ``cols`` placed among all ``P`` unknowns: the same sums
+    as if the columns outside ``cols`` (all zero in these pairs) had been carried along."""
+    if cols.size == P:
         return ne
-    pos = cols if into is None else np.searchsorted(into, cols)
+    out = _place(ne, cols, P)
+    out.scores = {key: _place_rows(v[None, :], cols, P)[0] for key, v in ne.scores.items()}
+    return out
+
+
+def _place(ne: NormalEquations, pos: np.ndarray, size: int) -> NormalEquations:
+    """``ne`` (without its scores) on ``size`` unknowns, its own at the positions ``pos``, zeros
+    elsewhere."""
     N = np.zeros((size, size))
-    N[np.ix_(pos, pos)] = ne.N
+    N[pos[:, None], pos] = ne.N
     b = np.zeros(size)
     b[pos] = ne.b
     Nx = None
     if ne.Nx is not None:
         Nx = np.zeros((size, M))
         Nx[pos] = ne.Nx
-    scores = {}
-    for key, v in ne.scores.items():
-        z = np.zeros(size)
-        z[pos] = v
-        scores[key] = z
-    return NormalEquations(N, b, ne.lpl, ne.q, ne.clusters, ne.groups, ne.R, scores, Nx)
+    return NormalEquations(N, b, ne.lpl, ne.q, ne.clusters, ne.groups, ne.R, {}, Nx)
+
+
+def _place_rows(S, pos, size):
+    if S is None or pos.size == size:
+        return S
+    out = np.zeros((S.shape[0], size))
+    out[:, pos] = S
+    return out
 
 
 @dataclass
 class PartialSums:
     """A partial sum of tile tasks' normal equations on the unknowns ``cols`` (sorted) they
     touch: what :class:`lidarcal.calibration.reduce.TreeSum` adds. Two are added on the union
-    of their columns, each first placed there with zeros (:func:`expand`), so every sum is the
-    one of the (P, P) matrices, bit for bit, at a fraction of the cost: a tile touches about
-    40 of the P unknowns, and only the partial sums near the root of the tree grow to P."""
+    of their columns, each first placed there with zeros, so every sum is the one of the
+    (P, P) matrices, bit for bit, at a fraction of the cost: a tile touches about 40 of the P
+    unknowns, and only the partial sums near the root of the tree grow to P. The clusters'
+    scores are kept as rows of one array (``keys``, ``S``) in the order the (P, P) sums keep
+    them, so a merge costs a few array operations however many clusters it holds."""
 
     cols: np.ndarray
-    ne: NormalEquations
+    ne: NormalEquations                  # its scores are in keys / S
+    keys: list = field(default_factory=list)
+    S: Optional[np.ndarray] = None       # (len(keys), cols.size)
+
+    @classmethod
+    def of(cls, cols, ne: NormalEquations) -> "PartialSums":
+        keys = list(ne.scores)
+        S = np.array([ne.scores[k] for k in keys]) if keys else None
+        bare = NormalEquations(ne.N, ne.b, ne.lpl, ne.q, ne.clusters, ne.groups, ne.R, {}, ne.Nx)
+        return cls(cols, bare, keys, S)
 
     def __add__(self, other: "PartialSums") -> "PartialSums":
         if np.array_equal(self.cols, other.cols):
-            return PartialSums(self.cols, self.ne + other.ne)
-        cols = np.union1d(self.cols, other.cols)
-        return PartialSums(cols, expand(self.ne, self.cols, 0, cols) + expand(other.ne, other.cols, 0, cols))
+            cols, ne, Sa, Sb = self.cols, self.ne + other.ne, self.S, other.S
+        else:
+            cols = np.array(sorted(set(self.cols.tolist()) | set(other.cols.tolist())), np.int64)
+            pa, pb = np.searchsorted(cols, self.cols), np.searchsorted(cols, other.cols)
+            # each placed among the union with zeros (a + 0 is a: the larger one is only copied
+            # when it already spans the union)
+            A = self.ne if pa.size == cols.size else _place(self.ne, pa, cols.size)
+            B = other.ne if pb.size == cols.size else _place(other.ne, pb, cols.size)
+            ne = A + B
+            Sa, Sb = _place_rows(self.S, pa, cols.size), _place_rows(other.S, pb, cols.size)
+        if Sb is None:
+            return PartialSums(cols, ne, list(self.keys), Sa)
+        if Sa is None:
+            return PartialSums(cols, ne, list(other.keys), Sb)
+        index = {k: i for i, k in enumerate(self.keys)}
+        fresh = [j for j, k in enumerate(other.keys) if k not in index]
+        if len(fresh) < len(other.keys):
+            Sa = Sa.copy()
+            for j, k in enumerate(other.keys):
+                if k in index:
+                    Sa[index[k]] = Sa[index[k]] + Sb[j]
+        keys = list(self.keys) + [other.keys[j] for j in fresh]
+        return PartialSums(cols, ne, keys, np.vstack([Sa, Sb[fresh]]) if fresh else Sa)
 
     def full(self, P: int) -> NormalEquations:
         """The normal equations on all ``P`` unknowns (zeros outside ``cols``)."""
-        return expand(self.ne, self.cols, P)
+        e = self.ne
+        ne = (NormalEquations(e.N, e.b, e.lpl, e.q, e.clusters, e.groups, e.R, {}, e.Nx) if self.cols.size == P
+              else _place(e, self.cols, P))
+        S = self.S if self.cols.size == P or self.S is None else _place_rows(self.S, self.cols, P)
+        ne.scores = {} if S is None else {k: S[i] for i, k in enumerate(self.keys)}
+        return ne
 
 
 def _local_nuisances(g, gA, gB, normal, nodes_a, nodes_b, ia, ib):
