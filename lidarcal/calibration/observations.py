@@ -183,6 +183,49 @@ class TileInput:
         return cls(index, group, tuple(tile.key), sa.xyz[la], sa.t[la], geometry_rows(sa.geom, la), sb.xyz[lb],
                    geometry_rows(sb.geom, lb), nodes(sa, la), nodes(sb, lb))
 
+    def geom_b_rows(self, rows):
+        """The geometry of the S2 points ``rows`` (indices into ``xyz_b``)."""
+        return geometry_rows(self.geom_b, rows)
+
+    def nodes_rows(self, side: str, rows):
+        """``(node, node1, frac)`` of the points ``rows`` of S1 (``side='a'``) or S2."""
+        nodes = self.nodes_a if side == "a" else self.nodes_b
+        return None if nodes is None else tuple(v[rows] for v in nodes)
+
+
+class StripTileInput(TileInput):
+    """The local run's :class:`TileInput`: the same fields, gathered from the two strips' used
+    points when first read, so an iteration that finds the tile's TIN and kd-tree in its cache
+    gathers S1's points and only the S2 rows its pairs use (the same values)."""
+
+    def __init__(self, index, group, tile, sa: "_StripData", sb: "_StripData"):   # noqa: D107
+        self.index, self.group, self.key = index, group, tuple(tile.key)
+        self._sa, self._sb, self._tile = sa, sb, tile
+        self._got = {}
+
+    def _get(self, name, make):
+        if name not in self._got:
+            self._got[name] = make()
+        return self._got[name]
+
+    la = property(lambda self: self._get("la", lambda: self._sa.local(self._tile.idx_a)))
+    lb = property(lambda self: self._get("lb", lambda: self._sb.local(self._tile.idx_b)))
+    xyz_a = property(lambda self: self._get("xyz_a", lambda: self._sa.xyz[self.la]))
+    t_a = property(lambda self: self._get("t_a", lambda: self._sa.t[self.la]))
+    geom_a = property(lambda self: self._get("geom_a", lambda: geometry_rows(self._sa.geom, self.la)))
+    xyz_b = property(lambda self: self._get("xyz_b", lambda: self._sb.xyz[self.lb]))
+    geom_b = property(lambda self: self._get("geom_b", lambda: geometry_rows(self._sb.geom, self.lb)))
+
+    def geom_b_rows(self, rows):
+        return geometry_rows(self._sb.geom, self.lb[rows])
+
+    def nodes_rows(self, side: str, rows):
+        d, local = (self._sa, self.la) if side == "a" else (self._sb, self.lb)
+        if d.node is None:
+            return None
+        r = local[rows]
+        return d.node[r], d.node1[r], d.frac[r]
+
 
 @dataclass
 class TileSums:
@@ -293,14 +336,13 @@ class PartialSums:
         return ne
 
 
-def _local_nuisances(g, gA, gB, normal, nodes_a, nodes_b, ia, ib):
+def _local_nuisances(g, gA, gB, normal, na, nb):
     """The design rows with the nuisance columns of the nodes these pairs touch only (dense):
     the columns of :func:`_nuisance_block` (S1 with sign +1, S2 with -1), the same values.
-    Returns ``(G, cols)``: (n, 8 + 6 x nodes) and the global column of each. A node's six
+    ``na``, ``nb``: ``(node, node1, frac)`` of the pairs' S1 points and S2 vertices. Returns
+    ``(G, cols)``: (n, 8 + 6 x nodes) and the global column of each. A node's six
     columns are the sum, in the order S1 before, S1 after, S2 before, S2 after, of the terms
     of the pairs interpolated from it (the others add an exact zero)."""
-    na = [nodes_a[0][ia], nodes_a[1][ia], nodes_a[2][ia]]
-    nb = [nodes_b[0][ib], nodes_b[1][ib], nodes_b[2][ib]]
     touched = np.unique(np.concatenate([na[0], na[1], nb[0], nb[1]]))
     n = g.shape[0]
     G = np.empty((n, M + 6 * touched.size))
@@ -377,10 +419,11 @@ def batch_tile_sums(inputs, caches, delta, scale, iteration, opts, P, xfull) -> 
             c.hint = np.full(search[k].shape[0], -1, np.int64)
             c.memo = NeighbourMemo(search[k].shape[0], int(opts["k_plane"]))
     plane = opts["normal"] == "plane"
+    surfs = [caches[k].surface for k in live]     # S2's points of the tile (the kd-tree's own copy)
     cors = point_to_patch_batch(
-        [search[k] for k in live], [inputs[k].xyz_b[caches[k].tin_idx] for k in live],
+        [search[k] for k in live], [s[caches[k].tin_idx] for s, k in zip(surfs, live)],
         tins=[caches[k].tin for k in live], trees=[caches[k].tree for k in live],
-        plane_surfaces=[inputs[k].xyz_b if plane else None for k in live],
+        plane_surfaces=[s if plane else None for s in surfs],
         hints=[caches[k].hint for k in live], memos=[caches[k].memo if plane else None for k in live],
         **_search_opts(opts))
     if not live:
@@ -410,7 +453,7 @@ def _pair_rows(inputs, caches, cors):
     ia = [cor.idx_a for cor in cors]
     ib = [c.tin_idx[cor.idx_b] for c, cor in zip(caches, cors)]
     ga = _concat_geometry([geometry_rows(inp.geom_a, r) for inp, r in zip(inputs, ia)])
-    gb = _concat_geometry([geometry_rows(inp.geom_b, r) for inp, r in zip(inputs, ib)])
+    gb = _concat_geometry([inp.geom_b_rows(r) for inp, r in zip(inputs, ib)])
     normal = np.concatenate([cor.normal for cor in cors])
     AA = design_blocks(ga)          # Habib Eq. 8, or the full attitude (calibration/attitude.py)
     AB = design_blocks(gb)
@@ -439,7 +482,7 @@ def _tile_equations(inp: TileInput, cor, rows, delta, scale, iteration, opts, P,
         g[:, 6] = 0.0
     cols = np.arange(M)
     if P > M:
-        g, cols = _local_nuisances(g, gA, gB, cor.normal, inp.nodes_a, inp.nodes_b, ia, ib)
+        g, cols = _local_nuisances(g, gA, gB, cor.normal, inp.nodes_rows("a", ia), inp.nodes_rows("b", ib))
     cluster = np.floor(inp.t_a[ia] / opts["cluster_seconds"]).astype(np.int64)
     resid = l - g @ np.asarray(xfull, float)[cols]   # residual with biases and strip errors removed
     w = np.full(l.size, 1.0 / scale ** 2)

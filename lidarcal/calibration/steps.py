@@ -33,6 +33,7 @@ from ..trajectory import point_geometry
 from . import attitude
 from .nuisance import NUISANCE_NAMES
 from .observations import (_choose_tiles, _control_task, _eligible, _Pair, _StripData, _TileCache, TileInput,
+                           StripTileInput,
                            slim_geometry, batch_tile_sums)
 from .reduce import TreeSum, in_index_order, single_blas_thread, tile_batches
 
@@ -243,6 +244,11 @@ class Workspace:
         p, _, t = self.tasks[k]
         return TileInput.from_strips(k, p.name, t, self.data[p.a], self.data[p.b])
 
+    def local_input(self, k: int) -> TileInput:
+        """The tile input of the local run (gathered as it is read: :class:`StripTileInput`)."""
+        p, _, t = self.tasks[k]
+        return StripTileInput(k, p.name, t, self.data[p.a], self.data[p.b])
+
     def tile_results(self, delta, scale, it, xfull, cancel=None):
         """``(k, TileSums or None)`` of every tile task, in task-index order."""
         if self.dask is not None:
@@ -255,7 +261,7 @@ class Workspace:
             return
 
         def task(ks):
-            return batch_tile_sums([self.tile_input(k) for k in ks], [self.caches[k] for k in ks], delta, scale,
+            return batch_tile_sums([self.local_input(k) for k in ks], [self.caches[k] for k in ks], delta, scale,
                                    it, self.opts, self.P, xfull)
 
         workers = max(1, int(self.opts["workers"]))
