@@ -39,7 +39,7 @@ from .apply import apply_calibration, fast_geometry, trajectory_error_at
 from .core import build_result, calibrate
 from .nuisance import NUISANCE_NAMES, gauss_markov_precision
 from .observations import (_NUI_COLS, _choose_tiles, _control_field, _control_task, _eligible,
-                           _linear_field, _nuisance_block, _Pair, _pair_tile_task, _search_opts,
+                           _nuisance_block, _Pair, _pair_tile_task, _search_opts,
                            _StripData, _TileCache, _with_nuisances)
 from .options import DEFAULTS, M, _options, _select_params, error_model_options
 from .result import CalibrationResult

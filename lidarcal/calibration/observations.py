@@ -62,21 +62,14 @@ _TileCache = TileSurface
 def _field_operator(xyz, geom):
     """The least-squares linear field of the S2 correction ``A_B delta`` over a tile as a linear
     operator of ``delta`` (the correction of Habib Eq. 8 is linear in the biases, so the fit
-    of :func:`_linear_field` is ``coef = F delta``, the same plane to rounding): ``(mu, F)``
-    with ``F`` (4, 3, 8), computed once per tile instead of fitting again every iteration."""
+    of the corrections ``A_B delta`` on ``c0 + C (xyz - mean)`` is ``coef = F delta``):
+    ``(mu, F)`` with ``F`` (4, 3, 8), computed once per tile instead of fitting the corrections
+    again every iteration (the same plane to rounding)."""
     mu = xyz.mean(axis=0)
     X = np.column_stack([np.ones(xyz.shape[0]), xyz - mu])
     A = design_blocks(geom).reshape(xyz.shape[0], 24)
     F, *_ = np.linalg.lstsq(X, A, rcond=None)
     return mu, F.reshape(4, 3, 8)
-
-
-def _linear_field(xyz, values):
-    """Least-squares fit ``values ~ c0 + C (xyz - mean)``; returns a function of xyz."""
-    mu = xyz.mean(axis=0)
-    X = np.column_stack([np.ones(xyz.shape[0]), xyz - mu])
-    coef, *_ = np.linalg.lstsq(X, values, rcond=None)
-    return lambda p: np.column_stack([np.ones(p.shape[0]), p - mu]) @ coef
 
 
 def _control_field(surf, corr, ctrl_xyz, delta, cache=None, k: int = 16):
@@ -397,7 +390,7 @@ def _search_points(inp: TileInput, cache: _TileCache, delta, opts):
     if cache.tin is False:
         return None
     if not np.any(delta):
-        return inp.xyz_a - 0.0 + 0.0
+        return inp.xyz_a.copy()
     if getattr(cache, "field", None) is None:
         cache.field = _field_operator(surf, inp.geom_b)
     mu, F = cache.field
@@ -413,6 +406,8 @@ def batch_tile_sums(inputs, caches, delta, scale, iteration, opts, P, xfull) -> 
     the tiles are batched. Returns one ``TileSums`` or None per input, in order."""
     search = [_search_points(inp, c, delta, opts) for inp, c in zip(inputs, caches)]
     live = [k for k, s in enumerate(search) if s is not None]
+    if not live:
+        return [None] * len(inputs)
     for k in live:
         c = caches[k]
         if getattr(c, "hint", None) is None or c.hint.shape[0] != search[k].shape[0]:
@@ -426,8 +421,6 @@ def batch_tile_sums(inputs, caches, delta, scale, iteration, opts, P, xfull) -> 
         plane_surfaces=[s if plane else None for s in surfs],
         hints=[caches[k].hint for k in live], memos=[caches[k].memo if plane else None for k in live],
         **_search_opts(opts))
-    if not live:
-        return [None] * len(inputs)
     rows = _pair_rows([inputs[k] for k in live], [caches[k] for k in live], cors)
     out = [None] * len(inputs)
     for k, cor, r in zip(live, cors, rows):
