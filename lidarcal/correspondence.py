@@ -120,10 +120,10 @@ class ShiftedTIN:
       vectorised over the points: into the neighbour opposite the most negative barycentric
       coordinate; it terminates on a Delaunay triangulation), from a triangle at a vertex of
       the point's cell of a coarse grid (or the triangle found for the same point in the last
-      iteration); locating each cell's centre first shortens the first walk but cost more
-      than it saved (issue 16: 4 of the 15 ms a tile took to build); a point is in a triangle when its barycentric
-      coordinates are >= -1e-12 (scipy: 100 machine epsilons), and outside (-1) when the walk
-      leaves through the hull.
+      iteration; locating each cell's centre first shortened the first walk but cost more
+      than it saved: 4 of the 15 ms a tile took to build); a point is in a triangle when its
+      barycentric coordinates are >= -1e-12 (scipy: 100 machine epsilons), and outside (-1)
+      when the walk leaves through the hull.
     """
 
     EPS = 100 * np.finfo(float).eps

@@ -33,8 +33,7 @@ from ..trajectory import point_geometry
 from . import attitude
 from .nuisance import NUISANCE_NAMES
 from .observations import (_choose_tiles, _control_task, _eligible, _Pair, _StripData, _TileCache, TileInput,
-                           StripTileInput,
-                           slim_geometry, batch_tile_sums)
+                           StripTileInput, slim_geometry, batch_tile_sums)
 from .reduce import TreeSum, in_index_order, single_blas_thread, tile_batches
 
 log = logging.getLogger(__name__)
