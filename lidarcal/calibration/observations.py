@@ -233,20 +233,10 @@ class TileSums:
 
     def full(self, P: int) -> NormalEquations:
         """The normal equations on all ``P`` unknowns (zeros outside ``cols``)."""
-        return expand(self.ne, self.cols, P)
+        return self.partial().full(P)
 
     def partial(self) -> "PartialSums":
         return PartialSums.of(self.cols, self.ne)
-
-
-def expand(ne: NormalEquations, cols: np.ndarray, P: int) -> NormalEquations:
-    """``ne`` summed on the unknowns ``cols`` placed among all ``P`` unknowns: the same sums
-    as if the columns outside ``cols`` (all zero in these pairs) had been carried along."""
-    if cols.size == P:
-        return ne
-    out = _place(ne, cols, P)
-    out.scores = {key: _place_rows(v[None, :], cols, P)[0] for key, v in ne.scores.items()}
-    return out
 
 
 def _place(ne: NormalEquations, pos: np.ndarray, size: int) -> NormalEquations:
