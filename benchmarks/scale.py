@@ -9,7 +9,9 @@ For each size (millions of points) a synthetic LAZ strip pair is written (two op
 lines over a smooth terrain, 200 kHz, point format 6, EPSG:32611; the trajectory as text):
 ``line1.laz`` holds the first line (the size asked for), ``line2.laz`` the second (for
 calibrate). Each operation runs in its own subprocess; its wall time and peak resident set
-(``os.wait4`` rusage of that child, i.e. getrusage of the process) are printed, and the
+(``os.wait4`` rusage of that child: the largest resident set of the child and its worker
+processes) are printed, with the peak proportional set size of the whole process tree sampled
+every 50 ms (``tree PSS``: the memory a forked calibration takes with its workers), and the
 ratio to the laspy read+write of the same strip (``readwrite``: ``laspy.read`` then
 ``LasData.write`` of the same file, the floor of any product that rewrites the file).
 
@@ -268,11 +270,58 @@ def run_op(op: str, folder: Path, out: Path, chunk: int) -> dict:
     return info
 
 
+def _tree(pid: int) -> list:
+    """``pid`` and its descendants (Linux /proc)."""
+    out, todo = [], [pid]
+    while todo:
+        q = todo.pop()
+        out.append(q)
+        try:
+            for task in os.listdir(f"/proc/{q}/task"):
+                with open(f"/proc/{q}/task/{task}/children") as fh:
+                    todo.extend(int(c) for c in fh.read().split())
+        except OSError:
+            pass
+    return out
+
+
+def _tree_pss_mb(pid: int) -> float:
+    """The proportional set size of ``pid`` and its descendants (MB): shared pages (a forked
+    worker's view of its parent's arrays) are split between the processes that map them, so the
+    sum is the memory the process tree takes (its peak resident set counts one process only)."""
+    total = 0
+    for q in _tree(pid):
+        try:
+            with open(f"/proc/{q}/smaps_rollup") as fh:
+                for line in fh:
+                    if line.startswith("Pss:"):
+                        total += int(line.split()[1])
+                        break
+        except OSError:
+            pass
+    return total / 1024.0
+
+
 def measure(op: str, folder: Path, out: Path, chunk: int):
+    import threading
+
     cmd = [sys.executable, __file__, "--child", op, "--dir", str(folder), "--out", str(out), "--chunk", str(chunk)]
     t0 = time.perf_counter()
     p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=dict(os.environ))
+    peak, done = [0.0], threading.Event()
+
+    def sample():     # every 50 ms until the child ends
+        while not done.wait(0.05):
+            peak[0] = max(peak[0], _tree_pss_mb(p.pid))
+
+    sampler = threading.Thread(target=sample, daemon=True)
+    if os.path.exists(f"/proc/{os.getpid()}/smaps_rollup"):
+        sampler.start()
     _, status, ru = os.wait4(p.pid, 0)
+    done.set()
+    if sampler.is_alive():
+        sampler.join()
+    measure.tree_mb = peak[0] or None
     dt = time.perf_counter() - t0
     stdout, stderr = p.stdout.read().decode(), p.stderr.read().decode()
     p.returncode = os.waitstatus_to_exitcode(status)
@@ -368,14 +417,15 @@ def main(argv=None) -> int:
                 print(f"{size:5g} {op:16s} {sec:8.2f} {mb:8.0f} "
                       f"{(sec / rw) if rw else float('nan'):11.2f} {(sec / rd) if rd else float('nan'):7.2f} "
                       f"{mb * 2**20 / n:6.0f} {cpu[op]:7.2f} {(cpu[op] / crw) if crw else float('nan'):8.2f}"
-                      f" load {measure.load:4.1f}", flush=True)
+                      f" load {measure.load:4.1f}"
+                      + (f" tree PSS {measure.tree_mb:.0f} MB" if measure.tree_mb else ""), flush=True)
                 extra = {k: v for k, v in getattr(measure, "info", {}).items() if k != "seconds"}
                 if extra:
                     print(f"{'':5s} {'':16s} {json.dumps(extra)}", flush=True)
                 results.append({"mpoints": size, "op": op, "seconds": sec, "peak_mb": mb,
                                 "x_readwrite": sec / rw if rw else None, "x_read": sec / rd if rd else None,
                                 "cpu_s": cpu[op], "cpu_x_readwrite": cpu[op] / crw if crw else None,
-                                "load": measure.load,
+                                "load": measure.load, "tree_pss_mb": measure.tree_mb,
                                 **{k: v for k, v in getattr(measure, "info", {}).items() if k != "seconds"}})
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=2) + "\n")

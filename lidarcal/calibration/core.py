@@ -127,42 +127,46 @@ def calibrate(strips, trajectory, control=None, pairs="auto", params=None, progr
     n_iter = int(opts["iterations"])
     it = 0
     sums = None
-    for it in range(n_iter):
-        t_it0 = time.perf_counter()
-        check(cancel)
-        sums = iteration_sums(ws, it, n_iter, delta, scale, xfull, progress, cancel)
-        check_sums(sums, pair_list, opts, warnings)
-        if it == 0:
-            # step 3b: estimability on the first iteration's normal matrix (Habib 2.2)
-            first_groups = dict(sums.ne.groups)
-            first_stats = sums.pair_stats
-            est = choose_parameters(sums.ne, sums.betas, cands, rules, forced, opts)
-            solved = est.solved
-        if estimate and it == min(int(opts["error_model_iteration"]), n_iter - 1):
-            # step 4b: the GNSS/INS error model from this iteration (REML, error_model.py)
-            ws, strip_nodes, n_node, xfull, sums, nui_sig, nui_tau, model_info = _estimate_step(
-                ws, data, strip_nodes, nui_sig, nui_tau, opts, delta, xfull, sums, solved, it, n_iter, scale,
-                progress, cancel)
-            P = ws.P
-            prior = nuisance_prior(strip_nodes, n_node, nui_sig, nui_tau)
-        # Habib Eq. 25, 26, 28 with the nuisances and their prior
-        sol = solve(sums.ne, solved, prior=prior, consider=consider, carried=carried)
-        step = sol.delta - delta
-        delta = sol.delta
-        xfull = np.concatenate([delta, sol.nuisance])
-        r = np.concatenate(sums.resid) if sums.resid else np.zeros(0)
-        if r.size:
-            scale = max(robust_scale(r), 0.005)
-        history.append(delta.tolist())
-        t_iter.append(round(time.perf_counter() - t_it0, 2))
-        sig = np.sqrt(np.diag(sol.covariance))
-        rel = np.abs(step[solved]) / np.maximum(sig[solved], 1e-12)
-        log.info("iteration %d: delta=%s max change %.3g sigma, q=%d, scale %.4f m", it + 1,
-                 np.array2string(delta, precision=6), rel.max(), sol.q, scale)
-        if it >= 1 and rel.max() < opts["tol"]:
-            converged = True
-            break
-    ws.close()
+    ws0 = ws   # step 4b may replace ws; both share the worker processes
+    try:
+        for it in range(n_iter):
+            t_it0 = time.perf_counter()
+            check(cancel)
+            sums = iteration_sums(ws, it, n_iter, delta, scale, xfull, progress, cancel)
+            check_sums(sums, pair_list, opts, warnings)
+            if it == 0:
+                # step 3b: estimability on the first iteration's normal matrix (Habib 2.2)
+                first_groups = dict(sums.ne.groups)
+                first_stats = sums.pair_stats
+                est = choose_parameters(sums.ne, sums.betas, cands, rules, forced, opts)
+                solved = est.solved
+            if estimate and it == min(int(opts["error_model_iteration"]), n_iter - 1):
+                # step 4b: the GNSS/INS error model from this iteration (REML, error_model.py)
+                ws, strip_nodes, n_node, xfull, sums, nui_sig, nui_tau, model_info = _estimate_step(
+                    ws, data, strip_nodes, nui_sig, nui_tau, opts, delta, xfull, sums, solved, it, n_iter, scale,
+                    progress, cancel)
+                P = ws.P
+                prior = nuisance_prior(strip_nodes, n_node, nui_sig, nui_tau)
+            # Habib Eq. 25, 26, 28 with the nuisances and their prior
+            sol = solve(sums.ne, solved, prior=prior, consider=consider, carried=carried)
+            step = sol.delta - delta
+            delta = sol.delta
+            xfull = np.concatenate([delta, sol.nuisance])
+            r = np.concatenate(sums.resid) if sums.resid else np.zeros(0)
+            if r.size:
+                scale = max(robust_scale(r), 0.005)
+            history.append(delta.tolist())
+            t_iter.append(round(time.perf_counter() - t_it0, 2))
+            sig = np.sqrt(np.diag(sol.covariance))
+            rel = np.abs(step[solved]) / np.maximum(sig[solved], 1e-12)
+            log.info("iteration %d: delta=%s max change %.3g sigma, q=%d, scale %.4f m", it + 1,
+                     np.array2string(delta, precision=6), rel.max(), sol.q, scale)
+            if it >= 1 and rel.max() < opts["tol"]:
+                converged = True
+                break
+    finally:
+        ws.close()
+        ws0.close()
     if not converged:
         warnings.append(f"not converged after {n_iter} iterations (last change {rel.max():.2g} sigma); "
                         "raise iterations or check the data")
@@ -226,7 +230,7 @@ def _sums_on(ws, data, node_dt, old_nodes, xfull, opts, delta, it, n_iter, scale
     nodes, n_node = nuisance_layout(data, node_dt)
     ws2 = Workspace(data, ws.pairs, opts, M + 6 * n_node, control_xyz=ws.control_xyz,
                     ctrl_ok_ids=ws.ctrl_ok_ids, near_local=ws.near_local, caches=ws.caches,
-                    ctrl_caches=ws.ctrl_caches)
+                    ctrl_caches=ws.ctrl_caches, pool=ws.pool)
     x2 = _interpolate_nodes(xfull, old_nodes, nodes, n_node)
     x2[:M] = delta
     return ws2, nodes, n_node, x2, iteration_sums(ws2, it, n_iter, delta, scale, x2, progress, cancel)

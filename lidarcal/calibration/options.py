@@ -33,7 +33,8 @@ DEFAULTS = {
     "robust": True,
     "cluster_seconds": 5.0,      # s, time blocks of the cluster-robust covariance
     "sigma_control": 0.03,       # m, a-priori precision of control heights
-    "workers": 2,
+    "workers": 2,                # tile tasks in parallel on this machine
+    "engine": "auto",            # 'auto' | 'processes' | 'threads' (calibration/processes.py; docs/scale.md)
     "seed": 0,
     "min_visibility": 1e-3,
     "max_condition": 1e6,
@@ -120,6 +121,9 @@ def _options(options: dict) -> dict:
         raise InputError("error_model_fit must be 'tau' (correlation times), 'all' (sigmas too) or 'auto'")
     if not int(opts["max_nuisance_nodes"]) >= 2 or not float(opts["error_model_seconds"]) > 0:
         raise InputError("max_nuisance_nodes must be at least 2 and error_model_seconds positive")
+    if opts["engine"] not in ("auto", "processes", "threads"):
+        raise InputError("engine must be 'auto' (worker processes where fork is available, else threads), "
+                         "'processes' or 'threads'")
     if opts["normal"] not in ("plane", "triangle"):
         raise InputError("normal must be 'plane' or 'triangle'")
     for key in ("max_distance", "max_edge", "tile_size", "cluster_seconds", "dt", "position_tau_s",

@@ -34,6 +34,7 @@ from . import attitude
 from .nuisance import NUISANCE_NAMES
 from .observations import (_choose_tiles, _control_task, _eligible, _Pair, _StripData, _TileCache, TileInput,
                            StripTileInput, slim_geometry, batch_tile_sums)
+from .processes import ProcessTiles, choose_engine
 from .reduce import TreeSum, in_index_order, single_blas_thread, tile_batches
 
 log = logging.getLogger(__name__)
@@ -216,8 +217,9 @@ class IterationSums:
 class Workspace:
     """What every iteration needs and keeps: strips reduced to the points used, the (pair,
     tile) tasks and their caches (TINs built once), the control caches, the number of unknowns
-    ``P`` (8 + nuisances) and the engine of the tile tasks: ``dask`` None (a local thread pool
-    of ``workers`` threads) or a ``dask.distributed.Client`` (docs/scale.md)."""
+    ``P`` (8 + nuisances) and the engine of the tile tasks: ``dask`` a ``dask.distributed.Client``,
+    or None for this machine: ``workers`` forked processes (:mod:`lidarcal.calibration.processes`,
+    option ``engine``) or threads (docs/scale.md)."""
 
     data: List[_StripData]
     pairs: List[_Pair]
@@ -229,6 +231,7 @@ class Workspace:
     caches: dict = field(default_factory=dict)
     ctrl_caches: list = field(default_factory=list)
     dask: object = None
+    pool: list = field(default_factory=list)   # [ProcessTiles] once forked; shared with step 4b's workspaces
     tasks: list = field(default_factory=list)
     _remote: object = None
 
@@ -258,6 +261,11 @@ class Workspace:
                                                 self.opts, self.P)
             yield from self._remote.results(delta, scale, it, xfull, cancel)
             return
+        if choose_engine(self.opts) == "processes":
+            if not self.pool:
+                self.pool.append(ProcessTiles(self, int(self.opts["workers"])))
+            yield from self.pool[0].results(delta, scale, it, xfull, self.P, self.opts, cancel)
+            return
 
         def task(ks):
             return batch_tile_sums([self.local_input(k) for k in ks], [self.caches[k] for k in ks], delta, scale,
@@ -278,7 +286,10 @@ class Workspace:
             blas.__exit__(None, None, None)
 
     def close(self) -> None:
-        """Release the tile inputs and caches a Dask run left on the workers."""
+        """Stop the worker processes; release the tile inputs and caches a Dask run left on the
+        workers."""
+        if self.pool:
+            self.pool.pop().close()
         if self._remote is not None:
             self._remote.close()
             self._remote = None

@@ -153,6 +153,8 @@ class CalibrateStrips(LidarcalAlgorithm):
             options["max_points_per_pair"] = self.parameterAsInt(parameters, "MAX_POINTS", context)
         options.update(gnss_ins_options(self, parameters, context))
         options.update(model_options(self, parameters, context))
+        # threads, not forked processes: QGIS is a GUI process (docs/scale.md, Local worker processes)
+        options["engine"] = "threads"
         result = cal.calibrate(strips, traj, control=control, pairs=pairs, params=params,
                                progress=bridge.progress_for(feedback, 0.0, 0.95), cancel=bridge.cancel_for(feedback),
                                **options)
