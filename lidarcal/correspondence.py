@@ -184,7 +184,7 @@ class ShiftedTIN:
 def _barycentric(points, tri, q):
     """Barycentric coordinates ``(c0, c1, c2)`` (each (n,)) of the points ``q`` in the triangles
     ``tri`` (n, 3) of ``points``."""
-    p0, p1, p2 = points[tri[:, 0]], points[tri[:, 1]], points[tri[:, 2]]
+    p0, p1, p2 = (np.take(points, tri[:, c], axis=0) for c in range(3))   # np.take: a faster gather
     a, b, d = p0 - p2, p1 - p2, q - p2
     det = a[:, 0] * b[:, 1] - b[:, 0] * a[:, 1]
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -201,7 +201,7 @@ def _walk(points, simplices, neighbors, q, cur, eps) -> np.ndarray:
     out = np.full(q.shape[0], -1, np.int64)
     act = np.arange(q.shape[0])
     for step in range(4 * simplices.shape[0] + 8):
-        c0, c1, c2 = _barycentric(points, simplices[cur], q[act])
+        c0, c1, c2 = _barycentric(points, np.take(simplices, cur, axis=0), np.take(q, act, axis=0))
         f0, f1, f2 = np.isfinite(c0), np.isfinite(c1), np.isfinite(c2)
         finite = f0 & f1 & f2
         inside = finite & (c0 >= -eps) & (c1 >= -eps) & (c2 >= -eps)
@@ -211,7 +211,7 @@ def _walk(points, simplices, neighbors, q, cur, eps) -> np.ndarray:
         j = np.where(c1 < c0, 1, 0)
         j = np.where(c2 < np.minimum(c0, c1), 2, j)
         j = np.where(finite, j, step % 3)
-        nxt = neighbors[cur, j]
+        nxt = np.take(neighbors.reshape(-1), cur * 3 + j)
         go = ~inside & (nxt >= 0)
         act, cur = act[go], nxt[go]
         if act.size == 0:
@@ -384,11 +384,11 @@ def _best_triangle(tin, surface, p, simplex, max_edge):
     """Among ``simplex`` and its three neighbours, the closest triangle that contains the foot of
     the point's normal and has no edge above ``max_edge``. Returns vertex indices (n, 3),
     normals, signed distances, feet and a validity mask."""
-    cand = np.concatenate([simplex[:, None], tin.neighbors[simplex]], axis=1)  # (n, 4)
+    cand = np.concatenate([simplex[:, None], np.take(tin.neighbors, simplex, axis=0)], axis=1)  # (n, 4)
     valid = cand >= 0
     candc = np.where(valid, cand, 0)
-    tri = tin.simplices[candc]                       # (n, 4, 3)
-    v0, v1, v2 = surface[tri[..., 0]], surface[tri[..., 1]], surface[tri[..., 2]]
+    tri = np.take(tin.simplices, candc, axis=0)      # (n, 4, 3)
+    v0, v1, v2 = (np.take(surface, tri[..., c], axis=0) for c in range(3))
     nrm = _triangle_normals(v0, v1, v2)
     dist = _dot(p[:, None, :] - v0, nrm)
     proj = p[:, None, :] - dist[..., None] * nrm
@@ -516,13 +516,15 @@ def _neighbours(tree, dense, q, k, memo, ids):
     return out
 
 
-def _plane_patches(proj_b, tile_p, ids, live, surfs, trees, plane_surfaces, k_plane, memos):
+def _plane_patches(proj_b, tile_p, ids, live, surfs, trees, plane_surfaces, k_plane, memos, tb=None):
     """Least-squares planes (:func:`plane_fit`) through the ``k_plane`` points of each tile's
     dense set nearest to each projection (one kd-tree query per tile, one batched fit). The
     neighbours are taken in index order, so a fit does not depend on the order a query
-    returns them in."""
+    returns them in. ``tb``: the batch's :class:`TINBatch`, whose joined surface is the dense
+    set when no tile has its own."""
     dense = [surfs[i] if plane_surfaces[i] is None else np.asarray(plane_surfaces[i], float) for i in live]
-    off = np.concatenate([[0], np.cumsum([d.shape[0] for d in dense])]).astype(np.int64)
+    joined = tb is not None and all(plane_surfaces[i] is None for i in live)
+    off = tb.pt_off if joined else np.concatenate([[0], np.cumsum([d.shape[0] for d in dense])]).astype(np.int64)
     bounds = np.searchsorted(tile_p, np.arange(len(live) + 1))
     nbr = np.empty((proj_b.shape[0], k_plane), np.int64)
     for j, i in enumerate(live):
@@ -531,7 +533,7 @@ def _plane_patches(proj_b, tile_p, ids, live, surfs, trees, plane_surfaces, k_pl
             continue
         tree = trees[i] if trees[i] is not None else cKDTree(dense[j])
         nbr[a:b] = _neighbours(tree, dense[j], proj_b[a:b], k_plane, memos[i], ids[a:b]) + off[j]
-    return plane_fit(np.concatenate(dense)[nbr])
+    return plane_fit(np.take(tb.surface if joined else np.concatenate(dense), nbr, axis=0))
 
 
 def point_to_patch_batch(points_list, surfaces, *, tins=None, trees=None, plane_surfaces=None, hints=None,
@@ -592,7 +594,7 @@ def point_to_patch_batch(points_list, surfaces, *, tins=None, trees=None, plane_
         tilt_ok = np.ones(p.shape[0], bool)
     else:
         anchor, nvec, rough, lam_mid = _plane_patches(proj_b, tile_p, keep - p_off[tile_p], live, surfs, trees,
-                                                      plane_surfaces, k_plane, memos)
+                                                      plane_surfaces, k_plane, memos, tb)
         # snap statistically insignificant tilts to vertical (module docstring)
         tilt = np.hypot(nvec[:, 0], nvec[:, 1])
         sigma_tilt = rough / np.sqrt(k_plane * lam_mid)

@@ -368,9 +368,9 @@ def tile_sums(inp: TileInput, cache: _TileCache, delta, scale, iteration, opts, 
 def _search_points(inp: TileInput, cache: _TileCache, delta, opts):
     """The tile's S1 points carried into S2's biased frame (``None`` when S2 cannot be
     triangulated); builds the tile's TIN and kd-tree the first time."""
-    surf = inp.xyz_b
     if cache.tin is None:
         # TIN on at most tin_points of S2 (about 4 per S1 point), plane fits on all of them
+        surf = inp.xyz_b
         cap = max(int(opts["tin_points"]), 4 * inp.xyz_a.shape[0])
         tin_idx = None
         if surf.shape[0] > cap:
@@ -382,7 +382,7 @@ def _search_points(inp: TileInput, cache: _TileCache, delta, opts):
     if not np.any(delta):
         return inp.xyz_a.copy()
     if getattr(cache, "field", None) is None:
-        cache.field = _field_operator(surf, inp.geom_b)
+        cache.field = _field_operator(cache.surface, inp.geom_b)   # the kd-tree's copy of inp.xyz_b
     mu, F = cache.field
     coef = F @ np.asarray(delta, float)                  # (4, 3): the fit of A_B delta over the tile
     pa = inp.xyz_a
@@ -405,10 +405,12 @@ def batch_tile_sums(inputs, caches, delta, scale, iteration, opts, P, xfull) -> 
             c.memo = NeighbourMemo(search[k].shape[0], int(opts["k_plane"]))
     plane = opts["normal"] == "plane"
     surfs = [caches[k].surface for k in live]     # S2's points of the tile (the kd-tree's own copy)
+    # a TIN on all of them needs no gather, and its points are the plane fits' points (None)
+    whole = [caches[k].tin_idx.shape[0] == s.shape[0] for s, k in zip(surfs, live)]
     cors = point_to_patch_batch(
-        [search[k] for k in live], [s[caches[k].tin_idx] for s, k in zip(surfs, live)],
+        [search[k] for k in live], [s if w else s[caches[k].tin_idx] for s, w, k in zip(surfs, whole, live)],
         tins=[caches[k].tin for k in live], trees=[caches[k].tree for k in live],
-        plane_surfaces=[s if plane else None for s in surfs],
+        plane_surfaces=[s if plane and not w else None for s, w in zip(surfs, whole)],
         hints=[caches[k].hint for k in live], memos=[caches[k].memo if plane else None for k in live],
         **_search_opts(opts))
     rows = _pair_rows([inputs[k] for k in live], [caches[k] for k in live], cors)
