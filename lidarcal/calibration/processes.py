@@ -67,6 +67,18 @@ def choose_engine(opts: dict) -> str:
     return "processes" if fork_available() else "threads"
 
 
+def _even_batches(n_tasks: int, workers: int) -> list:
+    """:func:`lidarcal.calibration.reduce.tile_batches`, made a multiple of ``workers`` in number
+    when it is not (360 tiles on 2 workers: 24 batches of 15, not 23 of 16), so no worker has a
+    batch more than the others; the batching does not change the results."""
+    batches = tile_batches(n_tasks, workers)
+    if workers > 1 and len(batches) % workers:
+        want = -(-len(batches) // workers) * workers
+        size = -(-n_tasks // want)
+        batches = [range(a, min(a + size, n_tasks)) for a in range(0, n_tasks, size)]
+    return batches
+
+
 def _portable(exc: BaseException) -> BaseException:
     """``exc`` if it pickles, else a RuntimeError with its text; the worker's traceback is kept
     in ``worker_traceback``."""
@@ -140,7 +152,7 @@ class ProcessTiles:
     def __init__(self, ws, workers: int):
         ctx = mp.get_context("fork")
         self.data = ws.data
-        self.batches = tile_batches(len(ws.tasks), workers)
+        self.batches = _even_batches(len(ws.tasks), int(workers))
         n = max(1, min(int(workers), len(self.batches)))
         self._sent = [tuple(getattr(d, a) for a in _LAYOUT) for d in self.data]
         self.procs, self.conns = [], []
