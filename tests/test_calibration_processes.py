@@ -107,3 +107,14 @@ def test_cancel_stops_the_workers(inputs):
     with pytest.raises(CancelledError):
         calibrate(strips, traj, engine="processes", progress=progress, cancel=token, **OPTS)
     assert _no_workers_left()
+
+
+def test_even_batches_cover_every_task_once_in_order():
+    from lidarcal.calibration.processes import _even_batches
+
+    for n in (1, 7, 33, 100, 360, 1001):
+        for w in (1, 2, 3, 8):
+            b = _even_batches(n, w)
+            assert [k for r in b for k in r] == list(range(n))
+            assert max(len(r) for r in b) <= 16
+    assert len(_even_batches(360, 2)) == 24          # not 23: no worker has a batch more
