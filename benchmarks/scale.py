@@ -10,9 +10,9 @@ lines over a smooth terrain, 200 kHz, point format 6, EPSG:32611; the trajectory
 ``line1.laz`` holds the first line (the size asked for), ``line2.laz`` the second (for
 calibrate). Each operation runs in its own subprocess; its wall time and peak resident set
 (``os.wait4`` rusage of that child: the largest resident set of the child and its worker
-processes) are printed, with the peak proportional set size of the whole process tree sampled
-every 50 ms (``tree PSS``: the memory a forked calibration takes with its workers), and the
-ratio to the laspy read+write of the same strip (``readwrite``: ``laspy.read`` then
+processes) are printed; for the calibrations, which fork worker processes, also the peak
+proportional set size of the whole process tree (``tree PSS``: the memory the run takes with its
+workers, sampled every 50 ms in a second run, since sampling slows the run), and the ratio to the laspy read+write of the same strip (``readwrite``: ``laspy.read`` then
 ``LasData.write`` of the same file, the floor of any product that rewrites the file).
 
 Operations: read (laspy read, coordinates and times), readwrite, apply_whole, apply
@@ -33,6 +33,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Optional
 
 import numpy as np
 
@@ -302,31 +303,44 @@ def _tree_pss_mb(pid: int) -> float:
     return total / 1024.0
 
 
-def measure(op: str, folder: Path, out: Path, chunk: int):
+#: operations whose command forks worker processes: their memory is the process tree's PSS
+TREE_OPS = ("calibrate", "calibrate6", "calibrate6_dask")
+
+
+def tree_peak(op: str, folder: Path, out: Path, chunk: int) -> Optional[float]:
+    """The peak PSS of the process tree of ``op`` (MB), sampled every 50 ms in a run of its own:
+    sampling slowed the calibration by about 1 s in 9, so the timed run is not sampled."""
     import threading
 
+    if not os.path.exists(f"/proc/{os.getpid()}/smaps_rollup"):
+        return None
     cmd = [sys.executable, __file__, "--child", op, "--dir", str(folder), "--out", str(out), "--chunk", str(chunk)]
-    t0 = time.perf_counter()
-    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=dict(os.environ))
+    p = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=dict(os.environ))
     peak, done = [0.0], threading.Event()
 
-    def sample():     # every 50 ms until the child ends
+    def sample():
         while not done.wait(0.05):
             peak[0] = max(peak[0], _tree_pss_mb(p.pid))
 
     sampler = threading.Thread(target=sample, daemon=True)
-    if os.path.exists(f"/proc/{os.getpid()}/smaps_rollup"):
-        sampler.start()
-    _, status, ru = os.wait4(p.pid, 0)
+    sampler.start()
+    p.wait()
     done.set()
-    if sampler.is_alive():
-        sampler.join()
-    measure.tree_mb = peak[0] or None
+    sampler.join()
+    return peak[0] if p.returncode == 0 and peak[0] > 0 else None
+
+
+def measure(op: str, folder: Path, out: Path, chunk: int):
+    cmd = [sys.executable, __file__, "--child", op, "--dir", str(folder), "--out", str(out), "--chunk", str(chunk)]
+    t0 = time.perf_counter()
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=dict(os.environ))
+    _, status, ru = os.wait4(p.pid, 0)
     dt = time.perf_counter() - t0
     stdout, stderr = p.stdout.read().decode(), p.stderr.read().decode()
     p.returncode = os.waitstatus_to_exitcode(status)
     if p.returncode != 0:
         return None, None, stderr.strip().splitlines()[-1] if stderr.strip() else f"exit {p.returncode}"
+    measure.tree_mb = tree_peak(op, folder, out, chunk) if op in TREE_OPS else None
     child = json.loads(stdout.strip().splitlines()[-1]) if stdout.strip() else {}
     # the work alone: the child reports its own time after the imports
     measure.info = child

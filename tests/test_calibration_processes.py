@@ -118,3 +118,18 @@ def test_even_batches_cover_every_task_once_in_order():
             assert [k for r in b for k in r] == list(range(n))
             assert max(len(r) for r in b) <= 16
     assert len(_even_batches(360, 2)) == 24          # not 23: no worker has a batch more
+
+
+def _engine_in_child(q):
+    q.put(choose_engine({"workers": 2, "engine": "processes"}))
+
+
+@needs_fork
+def test_a_daemonic_worker_runs_the_tiles_on_threads():
+    """A Dask or multiprocessing worker is daemonic and may not start processes of its own."""
+    ctx = mp.get_context("fork")
+    q = ctx.Queue()
+    p = ctx.Process(target=_engine_in_child, args=(q,), daemon=True)
+    p.start()
+    assert q.get(timeout=30) == "threads"
+    p.join()

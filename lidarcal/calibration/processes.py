@@ -61,6 +61,11 @@ def choose_engine(opts: dict) -> str:
     workers = max(1, int(opts.get("workers", 1)))
     if engine == "threads" or workers < 2:
         return "threads"
+    if mp.current_process().daemon:
+        # a daemonic process (a Dask or multiprocessing worker) may not start children
+        if engine == "processes":
+            log.warning("engine='processes' inside a daemonic worker process; running the tile tasks on threads")
+        return "threads"
     if engine == "processes" and not fork_available():
         log.warning("engine='processes' needs fork (Linux); running the tile tasks on threads")
         return "threads"

@@ -261,9 +261,13 @@ class Workspace:
                                                 self.opts, self.P)
             yield from self._remote.results(delta, scale, it, xfull, cancel)
             return
-        if choose_engine(self.opts) == "processes":
-            if not self.pool:
+        if not self.pool and choose_engine(self.opts) == "processes":
+            try:
                 self.pool.append(ProcessTiles(self, int(self.opts["workers"])))
+            except OSError as exc:        # e.g. a process limit: the threads give the same bytes
+                log.warning("could not start the calibration's worker processes (%s); using threads", exc)
+                self.opts = dict(self.opts, engine="threads")
+        if self.pool:
             yield from self.pool[0].results(delta, scale, it, xfull, self.P, self.opts, cancel)
             return
 
