@@ -133,3 +133,23 @@ def test_a_daemonic_worker_runs_the_tiles_on_threads():
     p.start()
     assert q.get(timeout=30) == "threads"
     p.join()
+
+
+@needs_fork
+def test_workers_leave_when_the_parent_is_gone(inputs):
+    """Each worker holds only its own pipe: when the parent's ends close (the parent died), every
+    worker reads the end of the file and exits."""
+    from lidarcal.calibration.processes import ProcessTiles
+    from lidarcal.calibration.steps import Workspace
+    import lidarcal.calibration.core  # noqa: F401
+
+    ws = Workspace([], [], {"workers": 3}, 8)
+    ws.tasks = list(range(6))                    # six dummy tasks: the workers are only started
+    pool = ProcessTiles(ws, 3)
+    for c in pool.conns:
+        c.close()                                # what the kernel does when the parent dies
+    for p in pool.procs:
+        p.join(timeout=20)
+        assert p.exitcode == 0, p
+    pool.procs, pool.conns = [], []
+    pool._finalizer.detach()

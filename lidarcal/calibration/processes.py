@@ -101,11 +101,15 @@ def _portable(exc: BaseException) -> BaseException:
     return out
 
 
-def _serve(conn, ws, mine) -> None:
+def _serve(conn, ws, mine, others=()) -> None:
     """A worker's loop: for each request, the batches ``mine`` [(batch index, task indices)]
-    of workspace ``ws`` (its forked copy), one answer per batch."""
+    of workspace ``ws`` (its forked copy), one answer per batch. ``others``: the parent's ends
+    of its own pipe and of the workers forked before (inherited by the fork), closed here so
+    that the worker sees the end of the file when the parent goes away."""
     from .observations import batch_tile_sums
 
+    for c in others:
+        c.close()
     signal.signal(signal.SIGINT, signal.SIG_IGN)      # Ctrl-C is the parent's to handle
     with single_blas_thread():
         while True:
@@ -165,7 +169,7 @@ class ProcessTiles:
         for w in range(n):
             mine = [(i, list(self.batches[i])) for i in range(w, len(self.batches), n)]
             parent, child = ctx.Pipe()
-            p = ctx.Process(target=_serve, args=(child, ws, mine), daemon=True,
+            p = ctx.Process(target=_serve, args=(child, ws, mine, self.conns + [parent]), daemon=True,
                             name=f"lidarcal-tiles-{w + 1}")
             p.start()
             child.close()
