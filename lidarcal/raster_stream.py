@@ -72,8 +72,9 @@ def stream_bounds_xy(paths, chunk_size=DEFAULT_CHUNK):
         with open_chunks(p, decompression_selection=laspy.DecompressionSelection.XY_RETURNS_CHANNEL) as src:
             crs = crs or src.crs
             for c in src.chunks(chunk_size):
-                lo = np.minimum(lo, c.xyz[:, :2].min(axis=0))
-                hi = np.maximum(hi, c.xyz[:, :2].max(axis=0))
+                x, y = c.xyz[:, 0], c.xyz[:, 1]     # column by column: the same extremes, faster
+                lo = np.minimum(lo, [x.min(), y.min()])
+                hi = np.maximum(hi, [x.max(), y.max()])
     return (lo[0], lo[1], hi[0], hi[1]), crs
 
 
