@@ -14,6 +14,19 @@ from ..errors import InputError
 
 M = len(PARAM_NAMES)
 
+
+def _default_workers() -> int:
+    """The cores this process may use, at least 2 and at most 8 (the tile tasks' results do not
+    depend on the number of workers; docs/scale.md, *Local worker processes*)."""
+    import os
+
+    try:
+        n = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        n = os.cpu_count() or 2
+    return int(min(8, max(2, n)))
+
+
 DEFAULTS = {
     "dt": 0.5,                   # s, half window of the local trajectory line (Habib step I)
     "max_distance": 1.5,         # m, point-patch normal distance threshold (Habib 2.3.1)
@@ -33,7 +46,7 @@ DEFAULTS = {
     "robust": True,
     "cluster_seconds": 5.0,      # s, time blocks of the cluster-robust covariance
     "sigma_control": 0.03,       # m, a-priori precision of control heights
-    "workers": 2,                # tile tasks in parallel on this machine
+    "workers": _default_workers(),  # tile tasks in parallel on this machine (2-8: its cores)
     "engine": "auto",            # 'auto' | 'processes' | 'threads' (calibration/processes.py; docs/scale.md)
     "seed": 0,
     "min_visibility": 1e-3,
