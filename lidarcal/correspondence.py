@@ -480,60 +480,93 @@ def _locate(tb: "TINBatch", P, tile, surface, max_edge, start):
 
 
 class NeighbourMemo:
-    """The ``k`` nearest dense points last found for each of a tile's S1 points, where they were
-    searched from (``at``) and how far that point may move before the set can change
-    (``slack``: half the gap between the k-th and the (k+1)-th distance; by the triangle
-    inequality no other point can come nearer than one of the set while the query point moves
-    less than that). The calibration's iterations move the points by millimetres, so most
-    kd-tree queries are skipped, and the answer is the one a query would give."""
+    """For each of a tile's S1 points: where its k nearest dense points were last searched from
+    (``at``), how far that point may move before the set can change (``slack``: half the gap
+    between the k-th and the (k+1)-th distance; by the triangle inequality no other point can
+    come nearer than one of the set while the query point moves less than that), and the plane
+    fitted to that set (``centroid``, ``normal``, ``rough``, ``lam``: :func:`plane_fit`). The
+    calibration's iterations move the points by millimetres, so most kd-tree queries and plane
+    fits are skipped, and the answer is the one a query and a fit would give (the same
+    neighbours in the same order, so the same arithmetic, bit for bit)."""
 
     def __init__(self, n: int, k: int):
-        self.nbr = np.zeros((n, k), np.int32)
+        self.k = int(k)
         self.at = np.zeros((n, 3))
         self.slack = np.full(n, -1.0)
+        self.centroid = np.zeros((n, 3))
+        self.normal = np.zeros((n, 3))
+        self.rough = np.zeros(n)
+        self.lam = np.zeros(n)
 
 
-def _neighbours(tree, dense, q, k, memo, ids):
-    """Indices (sorted) of the ``k`` points of ``dense`` nearest to ``q``; with ``memo`` (a
-    :class:`NeighbourMemo`, ``ids`` the S1 points' indices) queries only the points that moved
-    more than their slack."""
-    if memo is None:
-        _, nn = tree.query(q, k=k)
-        return np.sort(np.reshape(nn, (q.shape[0], k)), axis=1)
-    out = memo.nbr[ids].astype(np.int64)
+def _neighbours(tree, q, k):
+    """Indices (sorted) of the ``k`` points of the tree nearest to each ``q``."""
+    _, nn = tree.query(q, k=k)
+    return np.sort(np.reshape(nn, (q.shape[0], k)), axis=1)
+
+
+def _requery(tree, dense, q, k, memo, ids):
+    """The rows of ``q`` (S1 points ``ids``) that moved more than their slack, and their ``k``
+    nearest points (sorted); ``memo.at`` and ``memo.slack`` updated for them."""
     moved = _norm(q - memo.at[ids])
     redo = np.flatnonzero(~(moved < memo.slack[ids]))
-    if redo.size:
-        kk = min(k + 1, dense.shape[0])
-        dd, nn = tree.query(q[redo], k=kk)
-        dd, nn = np.reshape(dd, (redo.size, kk)), np.reshape(nn, (redo.size, kk))
-        fresh = np.sort(nn[:, :k], axis=1)
-        out[redo] = fresh
-        r = ids[redo]
-        memo.nbr[r] = fresh
-        memo.at[r] = q[redo]
-        memo.slack[r] = (dd[:, k] - dd[:, k - 1]) * (0.5 * (1.0 - 1e-9)) if kk > k else np.inf
-    return out
+    if redo.size == 0:
+        return redo, np.zeros((0, k), np.int64)
+    kk = min(k + 1, dense.shape[0])
+    dd, nn = tree.query(q[redo], k=kk)
+    dd, nn = np.reshape(dd, (redo.size, kk)), np.reshape(nn, (redo.size, kk))
+    r = ids[redo]
+    memo.at[r] = q[redo]
+    memo.slack[r] = (dd[:, k] - dd[:, k - 1]) * (0.5 * (1.0 - 1e-9)) if kk > k else np.inf
+    return redo, np.sort(nn[:, :k], axis=1)
 
 
 def _plane_patches(proj_b, tile_p, ids, live, surfs, trees, plane_surfaces, k_plane, memos, tb=None):
     """Least-squares planes (:func:`plane_fit`) through the ``k_plane`` points of each tile's
     dense set nearest to each projection (one kd-tree query per tile, one batched fit). The
     neighbours are taken in index order, so a fit does not depend on the order a query
-    returns them in. ``tb``: the batch's :class:`TINBatch`, whose joined surface is the dense
-    set when no tile has its own."""
+    returns them in. With a tile's :class:`NeighbourMemo`, only its points that moved more than
+    their slack are queried and fitted; the others keep their remembered plane. ``tb``: the
+    batch's :class:`TINBatch`, whose joined surface is the dense set when no tile has its own."""
     dense = [surfs[i] if plane_surfaces[i] is None else np.asarray(plane_surfaces[i], float) for i in live]
     joined = tb is not None and all(plane_surfaces[i] is None for i in live)
     off = tb.pt_off if joined else np.concatenate([[0], np.cumsum([d.shape[0] for d in dense])]).astype(np.int64)
     bounds = np.searchsorted(tile_p, np.arange(len(live) + 1))
-    nbr = np.empty((proj_b.shape[0], k_plane), np.int64)
+    n = proj_b.shape[0]
+    todo = []         # (tile slot, memo, rows of the batch to fit now, their neighbours)
     for j, i in enumerate(live):
         a, b = bounds[j], bounds[j + 1]
         if a == b:
             continue
         tree = trees[i] if trees[i] is not None else cKDTree(dense[j])
-        nbr[a:b] = _neighbours(tree, dense[j], proj_b[a:b], k_plane, memos[i], ids[a:b]) + off[j]
-    return plane_fit(np.take(tb.surface if joined else np.concatenate(dense), nbr, axis=0))
+        if memos[i] is None:
+            todo.append((j, None, np.arange(a, b), _neighbours(tree, proj_b[a:b], k_plane) + off[j]))
+        else:
+            redo, fresh = _requery(tree, dense[j], proj_b[a:b], k_plane, memos[i], ids[a:b])
+            todo.append((j, memos[i], a + redo, fresh + off[j]))
+    rows = np.concatenate([t[2] for t in todo]) if todo else np.zeros(0, np.int64)
+    if all(t[1] is None for t in todo):     # no memories: one fit of every row, in row order
+        points = tb.surface if joined else np.concatenate(dense)
+        fit = plane_fit(np.take(points, np.concatenate([t[3] for t in todo]), axis=0)) if todo else \
+            plane_fit(np.zeros((0, k_plane, 3)))
+        return fit
+    centroid, normal, rough, lam = np.empty((n, 3)), np.empty((n, 3)), np.empty(n), np.empty(n)
+    for j, memo, _, _ in todo:
+        if memo is not None:
+            a, b = bounds[j], bounds[j + 1]
+            sid = ids[a:b]
+            centroid[a:b], normal[a:b] = np.take(memo.centroid, sid, axis=0), np.take(memo.normal, sid, axis=0)
+            rough[a:b], lam[a:b] = np.take(memo.rough, sid), np.take(memo.lam, sid)
+    if rows.size:
+        points = tb.surface if joined else np.concatenate(dense)
+        c, nv, r, lm = plane_fit(np.take(points, np.concatenate([t[3] for t in todo]), axis=0))
+        centroid[rows], normal[rows], rough[rows], lam[rows] = c, nv, r, lm
+        for j, memo, rr, _ in todo:           # remember the new fits
+            if memo is not None and rr.size:
+                sid = ids[rr]
+                memo.centroid[sid], memo.normal[sid], memo.rough[sid], memo.lam[sid] = \
+                    centroid[rr], normal[rr], rough[rr], lam[rr]
+    return centroid, normal, rough, lam
 
 
 def point_to_patch_batch(points_list, surfaces, *, tins=None, trees=None, plane_surfaces=None, hints=None,

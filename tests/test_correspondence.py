@@ -130,12 +130,13 @@ def test_triangulate_transform_equals_scipy_and_locates_points():
     np.testing.assert_array_equal(fast.find_simplex(q), ref.find_simplex(q))
 
 
-def test_neighbour_memo_gives_the_query_answer_as_points_move():
-    """The remembered k nearest points are reused only while a point cannot have changed its
-    set: after every move the answer is the kd-tree's (as a set, in index order)."""
+def test_neighbour_memo_gives_the_query_and_fit_answer_as_points_move():
+    """The remembered k nearest points and their plane are reused only while a point cannot
+    have changed its set: after every move the planes are those of a fresh query and fit, bit
+    for bit, and small moves are answered from the memory."""
     from scipy.spatial import cKDTree
 
-    from lidarcal.correspondence import NeighbourMemo, _neighbours
+    from lidarcal.correspondence import NeighbourMemo, _plane_patches
 
     rng = np.random.default_rng(5)
     dense = np.column_stack([rng.uniform(0, 30, (3000, 2)), rng.normal(0, 0.05, 3000)])
@@ -143,15 +144,17 @@ def test_neighbour_memo_gives_the_query_answer_as_points_move():
     q = np.column_stack([rng.uniform(2, 28, (500, 2)), np.zeros(500)])
     memo = NeighbourMemo(q.shape[0], 8)
     ids = np.arange(q.shape[0])
+    tile = np.zeros(q.shape[0], np.int64)
     reused = 0
     for step in (0.0, 1e-3, 1e-2, 0.1, 0.5, 1e-4):
         q = q + rng.normal(0, step, q.shape) if step else q
         before = memo.at.copy()
-        got = _neighbours(tree, dense, q, 8, memo, ids)
+        got = _plane_patches(q, tile, ids, [0], [dense], [tree], [None], 8, [memo])
         reused += int(np.all(memo.at == before, axis=1).sum())
-        ref = np.sort(tree.query(q, k=8)[1], axis=1)
-        np.testing.assert_array_equal(got, ref)
-    assert reused > 500            # small moves were answered from the memo
+        ref = _plane_patches(q, tile, ids, [0], [dense], [tree], [None], 8, [None])
+        for g, r in zip(got, ref):
+            np.testing.assert_array_equal(g, r)
+    assert reused > 500            # small moves were answered from the memory
 
 
 @pytest.mark.parametrize("mode", ["triangle", "plane"])
