@@ -141,8 +141,9 @@ class ShiftedTIN:
         del tin
         # start triangles: a coarse grid of about two vertices a cell, every cell pointing to a
         # triangle at a vertex in it (or in the nearest cell that has one)
-        lo = self.points.min(axis=0)
-        span = np.maximum(self.points.max(axis=0) - lo, 1e-9)
+        px, py = self.points[:, 0], self.points[:, 1]      # column by column: the same extremes, faster
+        lo = np.array([px.min(), py.min()])
+        span = np.maximum(np.array([px.max(), py.max()]) - lo, 1e-9)
         cell = max(float(np.sqrt(span[0] * span[1] * self.PER_CELL / max(self.points.shape[0], 1))), 1e-9)
         shape = np.maximum(np.ceil(span / cell).astype(int), 1)
         vertex_tri = np.full(self.points.shape[0], -1, np.int64)
