@@ -143,7 +143,7 @@ def geometry_rows(geom, rows):
     kw = {f.name: getattr(geom, f.name) for f in fields(geom)}
     for k, v in kw.items():
         if v is not None:
-            kw[k] = np.zeros(0) if k in _UNUSED else v[rows]
+            kw[k] = np.zeros(0) if k in _UNUSED else np.take(v, rows, axis=0)   # np.take: a faster gather
     return type(geom)(**kw)
 
 
