@@ -76,29 +76,23 @@ def plan_pairs_and_tiles(strips, trajectory, control, pairs, opts, rng, cancel=N
     pair_list: List[_Pair] = []
     skipped = []
     origin = np.min([[s.xyz[:, 0].min(), s.xyz[:, 1].min()] for s in strips], axis=0)
+    groups = {}
     elig = [_eligible(s, opts) for s in strips]
 
     def _groups(i):
-        g = tile_groups(strips[i].xyz[elig[i]], origin, opts["tile_size"])
-        return {k: elig[i][v] for k, v in g.items()}   # back to strip indices
+        if i not in groups:
+            g = tile_groups(strips[i].xyz[elig[i]], origin, opts["tile_size"])
+            groups[i] = {k: elig[i][v] for k, v in g.items()}   # back to strip indices
+        return groups[i]
 
-    least = opts["min_overlap"] if given is None else 1e-3
-    fracs = []
     for a, b in cand:
         check(cancel)
-        fracs.append(overlap_fraction(thin[a], thin[b]))
-    # the tile groups of the strips of overlapping pairs, a strip per thread (numpy's sorts and
-    # casts release the interpreter lock); the tiles are then chosen pair by pair, in order
-    need = sorted({i for (a, b), f in zip(cand, fracs) if f >= least for i in (a, b)})
-    with cf.ThreadPoolExecutor(max_workers=max(1, min(int(opts["workers"]), len(need) or 1))) as ex:
-        groups = dict(zip(need, ex.map(_groups, need)))
-    for (a, b), frac in zip(cand, fracs):
-        check(cancel)
-        if frac < least:
+        frac = overlap_fraction(thin[a], thin[b])
+        if frac < (opts["min_overlap"] if given is None else 1e-3):
             skipped.append((a, b, frac))
             continue
         tiles = make_tiles(strips[a].xyz, strips[b].xyz, opts["tile_size"], margin=opts["max_edge"],
-                           min_points=20, origin=origin, groups_a=groups[a], groups_b=groups[b],
+                           min_points=20, origin=origin, groups_a=_groups(a), groups_b=_groups(b),
                            select=lambda t: _choose_tiles(t, opts, rng))
         if not tiles:
             skipped.append((a, b, frac))
@@ -142,23 +136,16 @@ def strip_geometry(strips, trajectory, control, plan: Plan, names, opts, cancel=
             d, _ = ctrl_tree.query(s.xyz[:, :2], distance_upper_bound=3 * opts["max_edge"])
             ctrl_near[i] = np.flatnonzero(np.isfinite(d))
             used[i].append(ctrl_near[i])
-    def one(i):
+    data: List[_StripData] = []
+    for i, s in enumerate(strips):
         check(cancel)
-        s = strips[i]
         u = np.unique(np.concatenate(used[i])) if used[i] else np.zeros(0, np.int64)
         if u.size:
             geom = attitude.geometry(kind, s.xyz[u], s.gps_time[u], trajectory, dt=opts["dt"])
         else:
             geom = attitude.geometry(kind, s.xyz[:1], s.gps_time[:1], trajectory, dt=opts["dt"])
             u = np.zeros(1, np.int64)
-        return _StripData(names[i], s.xyz[u], s.gps_time[u], slim_geometry(geom), plan.headings[i], u)
-
-    # a strip per thread (the geometry is numpy on whole arrays); the trajectory's local lines
-    # are fitted once before
-    if hasattr(trajectory, "_sample_lines"):
-        trajectory._sample_lines(opts["dt"])
-    with cf.ThreadPoolExecutor(max_workers=max(1, min(int(opts["workers"]), n))) as ex:
-        data: List[_StripData] = list(ex.map(one, range(n)))
+        data.append(_StripData(names[i], s.xyz[u], s.gps_time[u], slim_geometry(geom), plan.headings[i], u))
     near_local = [None if ctrl_near[i] is None else data[i].local(ctrl_near[i]) for i in range(n)]
     return data, near_local
 
