@@ -273,7 +273,7 @@ class TileSurface:
         self.tin_idx = None
         self.tree2 = None   # optional 2D kd-tree (the calibration's control tiles)
         self.hint = None    # optional: the triangles last found for the calibration's S1 points
-        self.memo = None    # optional: their plane-fit neighbours (NeighbourMemo)
+        self.memo = None    # optional: their plane fits and where they were searched (NeighbourMemo)
         self.field = None   # optional: the calibration's linear correction field of the tile
         if surf is not None:
             self.build(surf, tin_idx)
@@ -491,7 +491,6 @@ class NeighbourMemo:
     neighbours in the same order, so the same arithmetic, bit for bit)."""
 
     def __init__(self, n: int, k: int):
-        self.k = int(k)
         self.at = np.zeros((n, 3))
         self.slack = np.full(n, -1.0)
         self.centroid = np.zeros((n, 3))

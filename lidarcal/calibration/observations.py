@@ -420,13 +420,9 @@ def batch_tile_sums(inputs, caches, delta, scale, iteration, opts, P, xfull) -> 
     return out
 
 
-def _concat_geometry(geoms):
-    """One geometry holding the points of ``geoms`` (the same type, their fields joined)."""
-    kw = {}
-    for f in fields(geoms[0]):
-        vals = [getattr(g, f.name) for g in geoms]
-        kw[f.name] = None if vals[0] is None else np.concatenate(vals)
-    return type(geoms[0])(**kw)
+def _joined(geoms):
+    """The geometries' points as one (``Geometry.concatenate`` of their own type)."""
+    return type(geoms[0]).concatenate(geoms)
 
 
 def _pair_rows(inputs, caches, cors):
@@ -437,8 +433,8 @@ def _pair_rows(inputs, caches, cors):
     only from its own point, so each tile's rows are those computed for it alone)."""
     ia = [cor.idx_a for cor in cors]
     ib = [c.tin_idx[cor.idx_b] for c, cor in zip(caches, cors)]
-    ga = _concat_geometry([geometry_rows(inp.geom_a, r) for inp, r in zip(inputs, ia)])
-    gb = _concat_geometry([inp.geom_b_rows(r) for inp, r in zip(inputs, ib)])
+    ga = _joined([geometry_rows(inp.geom_a, r) for inp, r in zip(inputs, ia)])
+    gb = _joined([inp.geom_b_rows(r) for inp, r in zip(inputs, ib)])
     normal = np.concatenate([cor.normal for cor in cors])
     AA = design_blocks(ga)          # Habib Eq. 8, or the full attitude (calibration/attitude.py)
     AB = design_blocks(gb)
