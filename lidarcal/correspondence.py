@@ -38,6 +38,8 @@ from typing import List, Optional, Tuple
 import numpy as np
 from scipy.spatial import Delaunay, QhullError, cKDTree
 
+from .arrays import col_max, col_min
+
 log = logging.getLogger(__name__)
 
 NORMAL_MODES = ("plane", "triangle")
@@ -141,9 +143,8 @@ class ShiftedTIN:
         del tin
         # start triangles: a coarse grid of about two vertices a cell, every cell pointing to a
         # triangle at a vertex in it (or in the nearest cell that has one)
-        px, py = self.points[:, 0], self.points[:, 1]      # column by column: the same extremes, faster
-        lo = np.array([px.min(), py.min()])
-        span = np.maximum(np.array([px.max(), py.max()]) - lo, 1e-9)
+        lo = col_min(self.points)
+        span = np.maximum(col_max(self.points) - lo, 1e-9)
         cell = max(float(np.sqrt(span[0] * span[1] * self.PER_CELL / max(self.points.shape[0], 1))), 1e-9)
         shape = np.maximum(np.ceil(span / cell).astype(int), 1)
         vertex_tri = np.full(self.points.shape[0], -1, np.int64)
@@ -767,7 +768,7 @@ def overlap_fraction(xy_a: np.ndarray, xy_b: np.ndarray, cell: float = 10.0) -> 
     xy_b = np.asarray(xy_b, float)[:, :2]
     if xy_a.shape[0] == 0 or xy_b.shape[0] == 0:
         return 0.0
-    origin = np.minimum(_col_min(xy_a), _col_min(xy_b))
+    origin = np.minimum(col_min(xy_a), col_min(xy_b))
     ca = [np.floor((xy_a[:, j] - origin[j]) / cell).astype(np.int64) for j in (0, 1)]
     cb = [np.floor((xy_b[:, j] - origin[j]) / cell).astype(np.int64) for j in (0, 1)]
     n0 = int(max(ca[0].max(), cb[0].max())) + 1
@@ -786,7 +787,3 @@ def overlap_fraction(xy_a: np.ndarray, xy_b: np.ndarray, cell: float = 10.0) -> 
     return both / max(1, min(a.size, b.size))
 
 
-def _col_min(xy) -> np.ndarray:
-    """``xy.min(axis=0)`` of (n, 2) points, column by column (the same values, faster on strided
-    arrays)."""
-    return np.array([xy[:, 0].min(), xy[:, 1].min()])

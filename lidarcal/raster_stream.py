@@ -18,6 +18,7 @@ from typing import Optional
 
 import numpy as np
 
+from .arrays import col_max, col_min
 from .errors import InputError
 from .io.chunked import DEFAULT_CHUNK, open_chunks
 from .raster import GridSpec, Raster, _finish, _ground_from_low, _window_fill, bin_points
@@ -72,9 +73,8 @@ def stream_bounds_xy(paths, chunk_size=DEFAULT_CHUNK):
         with open_chunks(p, decompression_selection=laspy.DecompressionSelection.XY_RETURNS_CHANNEL) as src:
             crs = crs or src.crs
             for c in src.chunks(chunk_size):
-                x, y = c.xyz[:, 0], c.xyz[:, 1]     # column by column: the same extremes, faster
-                lo = np.minimum(lo, [x.min(), y.min()])
-                hi = np.maximum(hi, [x.max(), y.max()])
+                lo = np.minimum(lo, col_min(c.xyz, 2))
+                hi = np.maximum(hi, col_max(c.xyz, 2))
     return (lo[0], lo[1], hi[0], hi[1]), crs
 
 

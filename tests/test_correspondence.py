@@ -209,3 +209,19 @@ def test_overlap_fraction_and_groups_match_their_definitions():
     for key, idx in g.items():
         assert np.array_equal(idx, np.flatnonzero((cells[:, 0] == key[0]) & (cells[:, 1] == key[1])))
     assert sum(v.size for v in g.values()) == cells.shape[0]
+
+
+def test_column_extremes_are_numpys():
+    """lidarcal.arrays: the column-by-column extremes equal numpy's axis-0 ones (ints, floats,
+    strided columns, NaN)."""
+    from lidarcal.arrays import col_max, col_min
+
+    rng = np.random.default_rng(3)
+    ints = rng.integers(-1000, 1000, (5000, 2))
+    floats = rng.normal(size=(5000, 3)) * 1e6
+    floats[17, 1] = np.nan
+    for a in (ints, floats, floats[::3], floats[:, :2]):
+        np.testing.assert_array_equal(col_min(a), a.min(axis=0))
+        np.testing.assert_array_equal(col_max(a), a.max(axis=0))
+        assert col_min(a).dtype == a.min(axis=0).dtype
+    np.testing.assert_array_equal(col_min(floats, 2), floats[:, :2].min(axis=0))

@@ -23,6 +23,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ..adjustment import NormalEquations, analyse, correlation
+from ..arrays import col_min
 from ..robust import robust_scale, tukey_weights
 from ..biasmodel import PARAM_NAMES, correction
 from ..correspondence import make_tiles, overlap_fraction, tile_groups
@@ -75,7 +76,7 @@ def plan_pairs_and_tiles(strips, trajectory, control, pairs, opts, rng, cancel=N
             pitches.append(float(np.degrees(np.mean(trajectory.attitude(s.gps_time[sub])[1]))))
     pair_list: List[_Pair] = []
     skipped = []
-    origin = np.min([[s.xyz[:, 0].min(), s.xyz[:, 1].min()] for s in strips], axis=0)
+    origin = np.min([col_min(s.xyz, 2) for s in strips], axis=0)
     groups = {}
     elig = [_eligible(s, opts) for s in strips]
 

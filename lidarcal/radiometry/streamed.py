@@ -34,6 +34,7 @@ from typing import Dict, Optional
 
 import numpy as np
 
+from ..arrays import col_max, col_min
 from ..errors import InputError
 from ..io.chunked import DEFAULT_CHUNK, ChunkWriter, OffsetOverflow, open_chunks
 from ..progress import check, tick
@@ -160,9 +161,8 @@ def _window_normals(xyz, line, first, count, min_points=5, max_rms=0.15, max_off
     if ij is None:
         ij = _cells(xyz[:, :2], line)
     own = ij[first:first + count]
-    i, j = own[:, 0], own[:, 1]        # column by column: the same extremes, 10 x faster than axis=0
-    lo = np.array([i.min(), j.min()]) - 1
-    hi = np.array([i.max(), j.max()]) + 1
+    lo = col_min(own) - 1
+    hi = col_max(own) + 1
     wl, hl = int(hi[0] - lo[0]) + 1, int(hi[1] - lo[1]) + 1
     if _DENSE_CELLS > 0 and wl * hl <= max(_DENSE_CELLS, count):
         S, inverse, p, first = _dense_block_sums(xyz, ij, first, count, line, lo, hi, wl, hl)
