@@ -303,6 +303,11 @@ def _tree_pss_mb(pid: int) -> float:
     return total / 1024.0
 
 
+def _child_cmd(op: str, folder: Path, out: Path, chunk: int) -> list:
+    """The command that runs ``op`` in a child process of its own."""
+    return [sys.executable, __file__, "--child", op, "--dir", str(folder), "--out", str(out), "--chunk", str(chunk)]
+
+
 #: operations whose command forks worker processes: their memory is the process tree's PSS
 TREE_OPS = ("calibrate", "calibrate6", "calibrate6_dask")
 
@@ -314,7 +319,7 @@ def tree_peak(op: str, folder: Path, out: Path, chunk: int) -> Optional[float]:
 
     if not os.path.exists(f"/proc/{os.getpid()}/smaps_rollup"):
         return None
-    cmd = [sys.executable, __file__, "--child", op, "--dir", str(folder), "--out", str(out), "--chunk", str(chunk)]
+    cmd = _child_cmd(op, folder, out, chunk)
     p = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=dict(os.environ))
     peak, done = [0.0], threading.Event()
 
@@ -331,7 +336,7 @@ def tree_peak(op: str, folder: Path, out: Path, chunk: int) -> Optional[float]:
 
 
 def measure(op: str, folder: Path, out: Path, chunk: int):
-    cmd = [sys.executable, __file__, "--child", op, "--dir", str(folder), "--out", str(out), "--chunk", str(chunk)]
+    cmd = _child_cmd(op, folder, out, chunk)
     t0 = time.perf_counter()
     p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=dict(os.environ))
     _, status, ru = os.wait4(p.pid, 0)
