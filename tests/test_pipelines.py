@@ -133,7 +133,7 @@ def test_intensity_pipeline_equals_lidarcal_intensity(thin, tmp_path, backend):
                                                  f"corrected.filename={tmp_path / f'int_{i}.laz'}"],
                      backend=backend, strict=True)
         assert main(["intensity", str(path), str(tmp_path / f"cmd_{i}.laz"), "--trajectory", thin["sbet"],
-                     "--no-progress"]) == 0
+                     "--diagnostics", "--no-progress"]) == 0
         got, want = read_las(tmp_path / f"int_{i}.laz"), read_las(tmp_path / f"cmd_{i}.laz")
         assert np.array_equal(got.dims["intensity"], want.dims["intensity"])
         assert not np.array_equal(got.dims["intensity"], strip.dims["intensity"])

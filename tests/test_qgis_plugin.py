@@ -920,8 +920,9 @@ def test_workflow_intensity_correction_tracks_reflectance_better(workflow):
     ok = s.dims["radiometric_flags"] == 0
     refl = truth["reflectance"][ok]
     r_raw = np.corrcoef(s.dims["intensity_original"][ok].astype(float), refl)[0, 1]
-    r_cor = np.corrcoef(s.dims["intensity_corrected"][ok].astype(float), refl)[0, 1]
+    r_cor = np.corrcoef(s.dims["intensity"][ok].astype(float), refl)[0, 1]      # the corrected Intensity
     assert r_cor > r_raw, (r_raw, r_cor)
+    assert "intensity_corrected" not in s.dims and "incidence_angle" not in s.dims    # no diagnostics asked
 
 
 def test_workflow_layers_are_loaded_with_styles(workflow):

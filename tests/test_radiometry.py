@@ -181,7 +181,7 @@ def test_cli_intensity_round_trip(tmp_path):
     before = src.read_bytes()
     out = tmp_path / "out.laz"
     rc = _cli(["intensity", str(src), str(out), "--trajectory", str(traj_path), "--visibility", "30", "--evaluate",
-               "--no-progress"])
+               "--diagnostics", "--no-progress"])
     assert rc == 0
     assert src.read_bytes() == before            # input untouched
     o = read_las(out)
@@ -190,6 +190,17 @@ def test_cli_intensity_round_trip(tmp_path):
     np.testing.assert_array_equal(o.dims["intensity"],
                                   np.clip(np.rint(o.dims["intensity_corrected"].astype(float)), 0, 65535))
     assert r_squared(o.dims["intensity_corrected"], s["rho"]) > 0.98
+    # without --diagnostics (streamed): the corrected Intensity, the original and the flags only
+    rc = _cli(["intensity", str(src), str(tmp_path / "lean.laz"), "--trajectory", str(traj_path), "--visibility",
+               "30", "--no-progress"])
+    assert rc == 0
+    lean = read_las(tmp_path / "lean.laz")
+    import laspy
+    with laspy.open(str(tmp_path / "lean.laz")) as f:
+        assert list(f.header.point_format.extra_dimension_names) == ["intensity_original", "radiometric_flags"]
+    np.testing.assert_array_equal(lean.dims["intensity"], o.dims["intensity"])
+    np.testing.assert_array_equal(lean.dims["radiometric_flags"], o.dims["radiometric_flags"])
+    assert (tmp_path / "lean.laz").stat().st_size < 0.8 * out.stat().st_size
     assert (tmp_path / "out_vmr.png").stat().st_size > 1000
     js = json.loads((tmp_path / "out_radiometry.json").read_text())
     assert {c["class"] for c in js["classes_after"]} == {3, 4}

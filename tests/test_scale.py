@@ -13,6 +13,7 @@ import pytest
 
 from lidarcal.calibration import CalibrationResult, apply_calibration
 from lidarcal.io.las import read_las, write_las
+from lidarcal.radiometry.strips import EXTRA_DIMS
 from lidarcal.trajectory import read_trajectory, strip_geometry
 
 DELTA = np.array([0.05, -0.03, 0.08, np.radians(0.01), np.radians(-0.02), np.radians(0.015), 0.02, 1e-4])
@@ -200,12 +201,12 @@ def test_dask_spec_parsing():
 
 
 # ------------------------------------------------------------------ intensity (halo normals)
-def _whole_intensity(path, src, traj, **options):
+def _whole_intensity(path, src, traj, diagnostics=False, **options):
     from lidarcal.radiometry import correct_by_source, write_corrected_strip
 
     s = read_las(src)
     r = correct_by_source(s, traj, **options)
-    write_corrected_strip(path, s, r)
+    write_corrected_strip(path, s, r, diagnostics=diagnostics)
     return r
 
 
@@ -254,6 +255,34 @@ def test_streamed_intensity_is_the_whole_file_correction(setup, tmp_path, monkey
     s = correct_intensity_file(src, tmp_path / "stream100.laz", traj, chunk_size=9000, reference_range=100.0)
     assert s["u16_scale"] == r.u16_scale
     assert (tmp_path / "stream100.laz").read_bytes() == (tmp_path / "whole100.laz").read_bytes()
+    import laspy
+    with laspy.open(str(tmp_path / "stream100.laz")) as f:   # rescaled: the unrounded value is kept
+        assert "intensity_corrected" in f.header.point_format.extra_dimension_names
+
+
+@pytest.mark.parametrize("chunk", [7000, 1500])
+def test_streamed_intensity_frame_from_the_head_of_a_long_line(setup, tmp_path, monkeypatch, chunk):
+    """A line longer than the head (FRAME_POINTS, shrunk here to a few thousand points): the grid
+    comes from its first points, the chunks wait for them (several chunks when they are short),
+    and the one pass writes the whole-file correction's bytes, with and without diagnostics."""
+    import laspy
+    import lidarcal.radiometry.normals as normals
+    from lidarcal.radiometry.streamed import correct_intensity_file
+
+    _, src, _, traj, _ = setup
+    n = read_las(src).n
+    monkeypatch.setattr(normals, "FRAME_POINTS", 4000)
+    assert n > 3 * 4000
+    full = normals.default_cell(read_las(src).xyz[:, :2])
+    for diag in (False, True):
+        r = _whole_intensity(tmp_path / f"whole{diag}.laz", src, traj, diagnostics=diag)
+        assert r.normal_cell != full          # the head's density, not the whole line's
+        s = correct_intensity_file(src, tmp_path / f"stream{diag}.laz", traj, chunk_size=chunk, diagnostics=diag)
+        assert s["streamed"] and s["normal_cell"] == r.normal_cell
+        assert (tmp_path / f"stream{diag}.laz").read_bytes() == (tmp_path / f"whole{diag}.laz").read_bytes()
+        with laspy.open(str(tmp_path / f"stream{diag}.laz")) as f:
+            names = list(f.header.point_format.extra_dimension_names)
+        assert names == (list(EXTRA_DIMS) if diag else ["intensity_original", "radiometric_flags"])
 
 
 def test_streamed_intensity_several_flight_lines_and_unordered_points(small_mission, setup, tmp_path):

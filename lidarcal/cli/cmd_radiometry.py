@@ -37,9 +37,10 @@ def _pairs(text, cast):
 def register(sub) -> None:
     p = sub.add_parser("intensity", help="range/incidence/atmosphere correction of intensity (Habib Section 3)",
                        description="Correct LiDAR intensity for range, incidence angle and atmosphere "
-                                   "(docs/conventions.md Section 5). Writes Intensity (uint16, rescaled) and the extra "
-                                   "dimensions intensity_corrected, intensity_original, incidence_angle, "
-                                   "range_m, radiometric_flags.")
+                                   "(docs/conventions.md Section 5). Writes the corrected Intensity (uint16) and the extra "
+                                   "dimensions intensity_original and radiometric_flags (plus intensity_corrected "
+                                   "when Intensity had to be rescaled); --diagnostics adds intensity_corrected, "
+                                   "incidence_angle and range_m (docs/radiometry.md).")
     p.add_argument("input", help="input LAS/LAZ (with GPS time)")
     p.add_argument("output", help="output LAS/LAZ")
     add_trajectory(p)
@@ -54,6 +55,9 @@ def register(sub) -> None:
     p.add_argument("--prf", type=float, default=None, help="pulse repetition frequency, Hz (P_t ~ 1/PRF)")
     p.add_argument("--prf-reference", type=float, default=None, help="reference PRF, Hz (default: --prf)")
     p.add_argument("--normal-cell", type=float, default=None, help="cell of the normal plane fit, m (default: auto)")
+    p.add_argument("--diagnostics", action="store_true",
+                   help="also write intensity_corrected (float), incidence_angle and range_m per point "
+                        "(the file grows about 2.6 times: noisy floats compress badly)")
     p.add_argument("--evaluate", action="store_true",
                    help="also write OUTPUT_vmr.png (Habib Figure 5) and OUTPUT_radiometry.json (Table 5 per class)")
     p.add_argument("--chunk-size", type=int, default=500_000, metavar="N",
@@ -130,7 +134,7 @@ def cmd_intensity(args) -> int:
         with rf.transaction():
             s = correct_intensity_file(args.input, args.output, traj, chunk_size=args.chunk_size,
                                        progress=None if args.no_progress else progress_bar("intensity"),
-                                       **options)
+                                       diagnostics=args.diagnostics, **options)
         print(f"{args.output}: {s['points']} points, R_ref = {s['reference_range']:.1f} m, "
               f"extinction = {s['extinction'] * 1000:.4f} /km, {s['n_clipped']} incidence clipped, "
               f"{s['n_no_normal']} without normal (range-only)")
@@ -152,7 +156,7 @@ def _intensity(args, strip, traj) -> None:
                         reference_range=args.reference_range, range_exponent=args.range_exponent,
                         max_incidence_deg=args.max_incidence, prf=args.prf, prf_reference=args.prf_reference,
                         normal_cell=args.normal_cell)
-    write_corrected_strip(args.output, strip, res)
+    write_corrected_strip(args.output, strip, res, diagnostics=args.diagnostics)
     print(f"{args.output}: {res.range.size} points, R_ref = {res.reference_range:.1f} m, "
           f"extinction = {res.extinction * 1000:.4f} /km, {res.n_clipped} incidence clipped, "
           f"{res.n_no_normal} without normal (range-only)")

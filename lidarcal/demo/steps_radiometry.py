@@ -219,7 +219,7 @@ def radiometric_experiment(mission, out: Path, corrected_strips: Optional[List] 
         res.n_no_normal += r.n_no_normal
         if write_strips:
             path = out / f"{Path(s.path).stem}_intensity.laz"
-            write_corrected_strip(path, s, r, xyz=g)
+            write_corrected_strip(path, s, r, xyz=g, diagnostics=True)
             written.append(str(path))
         raw_i.append(np.asarray(s.dims["intensity"], float))
         cor_i.append(r.corrected.astype(float))

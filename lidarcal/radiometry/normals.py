@@ -9,6 +9,13 @@ cells; the normal is the eigenvector of the smallest eigenvalue of the block's c
 oriented upwards (n_z >= 0). Every point takes the normal of its cell's block, so the fit
 window is ``3 * cell`` wide (default ``cell`` gives ~4 points per cell, ~36 per block).
 
+The grid and the moment centre (decision where the spec is silent, docs/scale.md Section 2):
+they come from the *head* of the cloud, its first :data:`FRAME_POINTS` points in file order
+(:func:`normal_frame`): the cell size from their density, the grid origin at their minimum x, y
+and the centre at their mean. A cloud of at most that many points uses all its points, as
+before; a larger one gets the same frame whether it is corrected whole or streamed chunk by
+chunk in one pass (:mod:`lidarcal.radiometry.streamed`), so both give the same bytes.
+
 A block gives no normal when it has fewer than ``min_points`` points or its points are
 (nearly) collinear (middle eigenvalue below ``1e-6`` of the largest): those points are
 returned with a NaN normal and the caller falls back to a range-only correction.
@@ -17,7 +24,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..arrays import col_min
 from ..errors import InputError
+
+FRAME_POINTS = 1_000_000     # the head of a cloud that fixes its normal grid (module docstring)
 
 
 def default_cell(xy: np.ndarray, points_per_cell: float = 4.0) -> float:
@@ -46,6 +56,19 @@ def default_cell_from_sample(sub, step, points_per_cell=4.0) -> float:
     return float(np.sqrt(points_per_cell / (density * step)))
 
 
+def normal_frame(xyz, cell: float = None, points_per_cell: float = 4.0):
+    """``(cell, origin (2,), centre (3,))`` of the normal grid of ``xyz`` from its head
+    ``xyz[:FRAME_POINTS]`` (module docstring): :func:`default_cell` of the head (unless ``cell``
+    is given), the head's minimum x, y and its mean (numpy's order, on a C-contiguous copy, so
+    a streamed caller that stacks the same rows gets the same numbers)."""
+    head = np.ascontiguousarray(xyz[:FRAME_POINTS], dtype=float)
+    if cell is None:
+        cell = default_cell(head[:, :2], points_per_cell)
+    if not cell > 0:
+        raise InputError(f"normal cell size must be positive, got {cell}")
+    return float(cell), col_min(head[:, :2]), head.mean(axis=0)
+
+
 def grid_normals(xyz, cell: float = None, min_points: int = 5, max_rms: float = 0.15,
                  max_offset: float = 0.25, points_per_cell: float = 4.0):
     """Unit normals (N, 3) of a 3 x 3-cell plane fit around each point; NaN where none.
@@ -63,37 +86,59 @@ def grid_normals(xyz, cell: float = None, min_points: int = 5, max_rms: float = 
     if n == 0:
         raise InputError("no points: cannot estimate surface normals of an empty cloud")
     xy = xyz[:, :2]
-    if cell is None:
-        cell = default_cell(xy, points_per_cell)
-    if not cell > 0:
-        raise InputError(f"normal cell size must be positive, got {cell}")
-    mn = xy.min(axis=0)
-    ij = np.floor((xy - mn) / cell).astype(np.int64) + 1       # 1-cell border for the 3x3 block
+    cell, origin, c0 = normal_frame(xyz, cell, points_per_cell)
+    ij = np.floor((xy - origin) / cell).astype(np.int64)
+    ij -= col_min(ij) - 1                                       # 1-cell border for the 3x3 block
     w = int(ij[:, 0].max()) + 2
     h = int(ij[:, 1].max()) + 2
     if w * h > 200_000_000:
         raise InputError(f"normal grid of {w} x {h} cells is too large; give a larger cell size")
     flat = ij[:, 1] * w + ij[:, 0]
-    # local coordinates about the cloud centre keep the moment sums well conditioned
-    c0 = xyz.mean(axis=0)
-    p = xyz - c0
-    px, py, pz = p[:, 0], p[:, 1], p[:, 2]
+    # local coordinates about the head's centre keep the moment sums well conditioned
+    p = centred(xyz, c0)
     size = w * h
-    moments = [np.bincount(flat, minlength=size).astype(float)]
-    for v in (px, py, pz, px * px, px * py, px * pz, py * py, py * pz, pz * pz):
-        moments.append(np.bincount(flat, v, minlength=size))
-    M = np.stack(moments).reshape(10, h, w)
-    B = np.zeros_like(M)
-    for di in (-1, 0, 1):
-        for dj in (-1, 0, 1):
-            B[:, 1:-1, 1:-1] += M[:, 1 + di:h - 1 + di, 1 + dj:w - 1 + dj]
-    B = B.reshape(10, size)
-    cells = np.flatnonzero(M[0].reshape(size) > 0)          # occupied cells only
+    M = cell_moments(flat, p, size)
+    B = block_sums(M, w)
+    cells = np.flatnonzero(M[0] > 0)          # occupied cells only
     lut = np.full(size, -1, dtype=np.int64)
     lut[cells] = np.arange(cells.size)
     inverse = lut[flat]
     S = B[:, cells]
     return normals_from_moments(S, p, inverse, min_points, max_rms, max_offset), float(cell)
+
+
+def centred(xyz, c0):
+    """The columns ``(xyz - c0)[:, j]`` as three contiguous arrays (the same numbers)."""
+    return tuple(np.subtract(xyz[:, j], c0[j]) for j in range(3))
+
+
+def cell_moments(flat, p, size):
+    """(10, size): count and the sums of x, y, z, xx, xy, xz, yy, yz, zz of the points of each
+    cell (``flat``: a point's cell), by ``np.bincount`` (in point order)."""
+    px, py, pz = p
+    M = np.empty((10, size))
+    M[0] = np.bincount(flat, minlength=size)
+    for j, v in enumerate((px, py, pz), start=1):
+        M[j] = np.bincount(flat, v, minlength=size)
+    for j, (a, b) in enumerate(((px, px), (px, py), (px, pz), (py, py), (py, pz), (pz, pz)), start=4):
+        M[j] = np.bincount(flat, a * b, minlength=size)
+    return M
+
+
+def block_sums(M, w):
+    """The 3 x 3-block sums of cell moments ``M`` (10, h * w, rows of ``w`` cells): each cell
+    adds its nine neighbours in the order (-1, -1), (-1, 0), ... (1, 1). Row-major shifts of the
+    flat grid, correct for every cell off the grid's one-cell border (the border holds no point
+    whose normal is asked for)."""
+    size = M.shape[1]
+    B = np.zeros_like(M)
+    a, b = w + 1, size - w - 1
+    if b > a:
+        for di in (-1, 0, 1):
+            for dj in (-1, 0, 1):
+                off = di * w + dj
+                B[:, a:b] += M[:, a + off:b + off]
+    return B
 
 
 def smallest_eigenvector(a00, a01, a02, a11, a12, a22):
@@ -141,8 +186,9 @@ def smallest_eigenvector(a00, a01, a02, a11, a12, a22):
 def normals_from_moments(S, p, inverse, min_points, max_rms, max_offset):
     """Per-point plane normals from the 3x3-block moment sums ``S`` (10 x cells: count, sums of
     x, y, z and of the six products) of the cells; ``inverse`` maps each point of ``p`` to its
-    cell. A cell's normal is NaN with fewer than ``min_points``, collinear or rough (plane rms >
-    ``max_rms``) points; a point's normal is NaN farther than ``max_offset`` from its plane."""
+    cell (``p``: the three coordinate columns, :func:`centred`). A cell's normal is NaN with fewer
+    than ``min_points``, collinear or rough (plane rms > ``max_rms``) points; a point's normal is
+    NaN farther than ``max_offset`` from its plane."""
     cnt = S[0]
     ok = cnt >= min_points
     safe = np.where(ok, cnt, 1.0)
@@ -157,7 +203,9 @@ def normals_from_moments(S, p, inverse, min_points, max_rms, max_offset):
     out = np.take(normal, inverse, axis=0)          # normal[inverse] (np.take: the same rows, faster)
     # distance of each point from its block's plane: |n . p - n . centroid|
     d_cell = normal[:, 0] * mx + normal[:, 1] * my + normal[:, 2] * mz
-    offset = np.einsum("ij,ij->i", p, out)
+    offset = p[0] * out[:, 0]
+    offset += p[1] * out[:, 1]
+    offset += p[2] * out[:, 2]
     offset -= np.take(d_cell, inverse)
     np.abs(offset, out=offset)
     out[~(offset <= max_offset)] = np.nan

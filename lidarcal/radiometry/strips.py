@@ -1,10 +1,16 @@
 """Intensity correction of a LAS strip and the file it writes.
 
-Output dimensions (decision where the spec is silent on names):
-- ``Intensity`` (uint16): the corrected value rescaled (``IntensityResult.u16_scale``);
-- extra bytes ``intensity_corrected`` (float32), ``intensity_original`` (uint16, the input
-  Intensity), ``incidence_angle`` (float32 degrees, NaN where no normal), ``range_m``
-  (float32), ``radiometric_flags`` (uint8: 1 no normal / range-only, 2 incidence clipped).
+Output dimensions (decision where the spec is silent on names; docs/radiometry.md):
+- ``Intensity`` (uint16): the corrected value, rounded, and rescaled when the 99.99th
+  percentile exceeds 65535 (``IntensityResult.u16_scale``, usually 1);
+- extra bytes, always: ``intensity_original`` (uint16, the input Intensity: the correction
+  can be undone, and is never applied twice) and ``radiometric_flags`` (uint8: 1 no normal /
+  range-only, 2 incidence clipped);
+- ``intensity_corrected`` (float32, the unrounded value): when Intensity had to be rescaled,
+  so the physical value is kept, and with ``diagnostics``;
+- with ``diagnostics`` only: ``incidence_angle`` (float32 degrees, NaN where no normal) and
+  ``range_m`` (float32). They are noisy floats that LAZ compresses badly: all five dimensions
+  make a file 3.6 times the input's size, the default 1.4 times (docs/scale.md).
 """
 from __future__ import annotations
 
@@ -16,6 +22,14 @@ from ..errors import InputError
 from .correction import IntensityResult, correct_intensity
 
 EXTRA_DIMS = ("intensity_corrected", "intensity_original", "incidence_angle", "range_m", "radiometric_flags")
+
+
+def output_dims(diagnostics: bool = False, u16_scale: float = 1.0) -> tuple:
+    """The extra dimensions a corrected file holds, in :data:`EXTRA_DIMS` order (module docstring)."""
+    if diagnostics:
+        return EXTRA_DIMS
+    keep = {"intensity_original", "radiometric_flags"} | ({"intensity_corrected"} if u16_scale != 1.0 else set())
+    return tuple(d for d in EXTRA_DIMS if d in keep)
 
 
 def correct_strip(strip, trajectory, progress=None, cancel=None, xyz=None, **options) -> IntensityResult:
@@ -76,10 +90,11 @@ def correct_by_source(strip, trajectory, progress=None, cancel=None, **options) 
         options=dict(first.options, flight_lines=int(ids.size)))
 
 
-def write_corrected_strip(path, strip, result: IntensityResult, xyz=None) -> Path:
+def write_corrected_strip(path, strip, result: IntensityResult, xyz=None, diagnostics: bool = False) -> Path:
     """Write ``strip`` with the corrected Intensity and the extra dimensions above (atomic).
 
-    ``xyz`` replaces the coordinates (e.g. the calibrated ones the correction used).
+    ``xyz`` replaces the coordinates (e.g. the calibrated ones the correction used);
+    ``diagnostics`` adds the unrounded value, the incidence angle and the range.
     """
     from ..io.las import write_las
 
@@ -91,4 +106,5 @@ def write_corrected_strip(path, strip, result: IntensityResult, xyz=None) -> Pat
         "range_m": result.range.astype(np.float32),
         "radiometric_flags": result.flags.astype(np.uint8),
     }
+    extra = {k: extra[k] for k in output_dims(diagnostics, result.u16_scale)}
     return write_las(path, strip, xyz=xyz, dims={"intensity": result.intensity_u16}, extra_dims=extra)

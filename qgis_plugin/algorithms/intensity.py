@@ -1,7 +1,8 @@
 """Processing algorithm: range / incidence / atmosphere intensity correction (Habib Eq. 35-36)."""
 import os
 
-from qgis.core import (QgsProcessingOutputMultipleLayers, QgsProcessingParameterFileDestination,
+from qgis.core import (QgsProcessingOutputMultipleLayers, QgsProcessingParameterBoolean,
+                       QgsProcessingParameterFileDestination,
                        QgsProcessingParameterFolderDestination, QgsProcessingParameterNumber)
 
 from .. import compat
@@ -36,7 +37,8 @@ class CorrectIntensity(LidarcalAlgorithm):
             "extended Lambertian target). R comes from the trajectory, theta from local surface "
             "normals, the extinction from visibility, wavelength, temperature and pressure. Each "
             "strip is written again with the corrected Intensity and the extra dimensions "
-            "intensity_corrected, intensity_original, incidence_angle, range_m, radiometric_flags. "
+            "intensity_original and radiometric_flags; 'Diagnostic dimensions' adds "
+            "intensity_corrected, incidence_angle and range_m (about 2.6 times the file size). "
             "A strip corrected before is corrected from its original intensity, never twice.")
 
     def initAlgorithm(self, config=None):
@@ -45,6 +47,8 @@ class CorrectIntensity(LidarcalAlgorithm):
         for name, label, _kw, default, lo, hi in OPTIONS:
             self.addParameter(QgsProcessingParameterNumber(name, tr(label), compat.DOUBLE,
                                                            default, minValue=lo, maxValue=hi))
+        self.addParameter(QgsProcessingParameterBoolean(
+            "DIAGNOSTICS", tr("Diagnostic dimensions (unrounded value, incidence angle, range)"), defaultValue=False))
         self.addParameter(QgsProcessingParameterFolderDestination("OUTPUT", tr("Output folder")))
         self.addParameter(QgsProcessingParameterFileDestination("REPORT", tr("Correction report"),
                                                                 "HTML files (*.html)", optional=True,
@@ -62,6 +66,7 @@ class CorrectIntensity(LidarcalAlgorithm):
             if kw == "reference_range" and v <= 0:
                 continue
             options[kw] = v
+        self.diagnostics = self.parameterAsBool(parameters, "DIAGNOSTICS", context)
         cancel = bridge.cancel_for(feedback)
         with self.dask_client(parameters, context, feedback) as client:
             if client is not None:
@@ -96,7 +101,8 @@ class CorrectIntensity(LidarcalAlgorithm):
                      for p in group]
 
             def run(_folder, group=group, pairs=pairs, traj=traj):   # each worker writes its file atomically
-                got = dist.run_files(client, streamed.correct_intensity_file, pairs, traj, **options)
+                got = dist.run_files(client, streamed.correct_intensity_file, pairs, traj,
+                                     diagnostics=self.diagnostics, **options)
                 done.update({p: (b, s) for p, (_a, b), s in zip(group, pairs, got)})
 
             self.write_output(out_dir, run)
@@ -126,7 +132,7 @@ class CorrectIntensity(LidarcalAlgorithm):
                                            **options)
             stem = os.path.splitext(os.path.basename(path))[0]
             dst = os.path.join(out_dir, stem + "_icorr.laz")
-            self.write_output(dst, radiometry.write_corrected_strip, strip, res)
+            self.write_output(dst, radiometry.write_corrected_strip, strip, res, diagnostics=self.diagnostics)
             outs.append(dst)
             s = res.summary()
             rows.append([stem, s["points"], s["reference_range_m"], s["extinction_per_km"], s["n_clipped"],
