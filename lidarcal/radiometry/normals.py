@@ -103,7 +103,7 @@ def grid_normals(xyz, cell: float = None, min_points: int = 5, max_rms: float = 
     lut = np.full(size, -1, dtype=np.int64)
     lut[cells] = np.arange(cells.size)
     inverse = lut[flat]
-    S = B[:, cells]
+    S = B.take(cells, axis=1)
     return normals_from_moments(S, p, inverse, min_points, max_rms, max_offset), float(cell)
 
 
@@ -189,6 +189,37 @@ def normals_from_moments(S, p, inverse, min_points, max_rms, max_offset):
     cell (``p``: the three coordinate columns, :func:`centred`). A cell's normal is NaN with fewer
     than ``min_points``, collinear or rough (plane rms > ``max_rms``) points; a point's normal is
     NaN farther than ``max_offset`` from its plane."""
+    K = S.shape[1]
+    normal = np.empty((K, 3))
+    d_cell = np.empty(K)
+    for a, b in _blocks(K, _CELL_BLOCK):       # in blocks that stay in cache (the same numbers)
+        normal[a:b], d_cell[a:b] = _cell_planes(S[:, a:b], min_points, max_rms)
+    n = inverse.shape[0]
+    out = np.empty((n, 3))
+    for a, b in _blocks(n, _POINT_BLOCK):
+        idx = inverse[a:b]
+        o = np.take(normal, idx, axis=0)          # normal[inverse] (np.take: the same rows, faster)
+        # distance of each point from its block's plane: |n . p - n . centroid|
+        offset = p[0][a:b] * o[:, 0]
+        offset += p[1][a:b] * o[:, 1]
+        offset += p[2][a:b] * o[:, 2]
+        offset -= np.take(d_cell, idx)
+        np.abs(offset, out=offset)
+        o[~(offset <= max_offset)] = np.nan
+        out[a:b] = o
+    return out
+
+
+_CELL_BLOCK = 32_768
+_POINT_BLOCK = 65_536
+
+
+def _blocks(n, size):
+    return ((a, min(a + size, n)) for a in range(0, n, size))
+
+
+def _cell_planes(S, min_points, max_rms):
+    """The unit normal (NaN where refused) and ``n . centroid`` of each cell (columns of ``S``)."""
     cnt = S[0]
     ok = cnt >= min_points
     safe = np.where(ok, cnt, 1.0)
@@ -200,13 +231,4 @@ def normals_from_moments(S, p, inverse, min_points, max_rms, max_offset):
     rough = ~(np.sqrt(np.maximum(lam[2], 0.0)) <= max_rms)
     bad = ~ok | collinear | rough | ~np.all(np.isfinite(normal), axis=1)
     normal[bad] = np.nan
-    out = np.take(normal, inverse, axis=0)          # normal[inverse] (np.take: the same rows, faster)
-    # distance of each point from its block's plane: |n . p - n . centroid|
-    d_cell = normal[:, 0] * mx + normal[:, 1] * my + normal[:, 2] * mz
-    offset = p[0] * out[:, 0]
-    offset += p[1] * out[:, 1]
-    offset += p[2] * out[:, 2]
-    offset -= np.take(d_cell, inverse)
-    np.abs(offset, out=offset)
-    out[~(offset <= max_offset)] = np.nan
-    return out
+    return normal, normal[:, 0] * mx + normal[:, 1] * my + normal[:, 2] * mz

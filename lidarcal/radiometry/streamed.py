@@ -79,7 +79,7 @@ class _Line:
         head = _normals.FRAME_POINTS
         if not self.ready and self.held < head and xyz.shape[0]:
             part = xyz[:head - self.held]
-            self.head.append(np.array(part))
+            self.head.append(part)        # a view: the chunk is held (not changed) until the frame is known
             self.held += part.shape[0]
 
     def settle(self, normal_cell, bounds):
@@ -167,7 +167,7 @@ def _dense_block_sums(xyz, ij, first, count, line, lo, hi, wl, hl):
     cells = np.flatnonzero(M[0] > 0)
     lut = np.full(size, -1, dtype=np.int64)
     lut[cells] = np.arange(cells.size)
-    return B[:, cells], np.take(lut, local), p, first
+    return B.take(cells, axis=1), np.take(lut, local), p, first
 
 
 def _in_box(ij, lo, hi, first, count):
@@ -242,21 +242,24 @@ def _sparse_block_sums(xyz, ij, first, count, line):
 
 
 def _mark(line, ij):
-    """The super-cells of a chunk (its cells ``ij``), dilated by one (locality bitmap). Cells
-    outside the header's bounds are put on the bitmap's edge: that can only find a chunk not
-    local that is (a whole-file run instead), never miss one."""
-    m = np.zeros_like(line.seen)
+    """The super-cells of a chunk (its cells ``ij``) on the window of the locality bitmap they
+    touch, and that window dilated by one: ``(rows, cols, marked, dilated)``. Cells outside the
+    header's bounds are put on the bitmap's edge: that can only find a chunk not local that is
+    (a whole-file run instead), never miss one."""
+    h, w = line.seen.shape
     b = (ij - line.b0) // line.g + 1
-    np.clip(b[:, 0], 0, m.shape[1] - 1, out=b[:, 0])
-    np.clip(b[:, 1], 0, m.shape[0] - 1, out=b[:, 1])
-    m[b[:, 1], b[:, 0]] = True
+    np.clip(b[:, 0], 1, w - 2, out=b[:, 0])
+    np.clip(b[:, 1], 1, h - 2, out=b[:, 1])
+    lo, hi = col_min(b) - 1, col_max(b) + 2          # one super-cell of margin for the dilation
+    m = np.zeros((int(hi[1] - lo[1]), int(hi[0] - lo[0])), bool)
+    m[b[:, 1] - lo[1], b[:, 0] - lo[0]] = True
     d = m.copy()
     d[1:, :] |= m[:-1, :]
     d[:-1, :] |= m[1:, :]
     e = d.copy()
     e[:, 1:] |= d[:, :-1]
     e[:, :-1] |= d[:, 1:]
-    return m, e
+    return slice(int(lo[1]), int(hi[1])), slice(int(lo[0]), int(hi[0])), m, e
 
 
 def _check_locality(line, ij):
@@ -265,14 +268,15 @@ def _check_locality(line, ij):
     if len(line.marks) == 2:
         old = line.marks.pop(0)
         if old is not None:
-            line.seen |= old
+            rows, cols, dilated = old
+            line.seen[rows, cols] |= dilated
     if ij.shape[0] == 0:
         line.marks.append(None)
         return
-    m, dilated = _mark(line, ij)
-    if np.any(m & line.seen):
+    rows, cols, m, dilated = _mark(line, ij)
+    if np.any(m & line.seen[rows, cols]):
         raise _NotLocal()
-    line.marks.append(dilated)
+    line.marks.append((rows, cols, dilated))
 
 
 def _quantile_from_top(top, n, q=_Q):
@@ -395,110 +399,186 @@ class _Pipeline:
 
 
 def _main_pass(in_path, out_path, trajectory, chunk_size, normal_cell, scale, diagnostics, progress, cancel,
-               options, pipeline=True):
-    """One pass over the file (module docstring); returns ``(summary, lines)``."""
-    from .correction import correct_intensity
+               options, pipeline=True, workers: int = 2):
+    """One pass over the file (module docstring); returns ``(summary, lines)``.
 
-    totals = {"n_clipped": 0, "n_no_normal": 0}
-    info = {}
-    lines: Dict[int, _Line] = {}
-    cells = {}     # (id(chunk), line key) -> the cells of the chunk's points of that line
-    parts = {}     # id(chunk) -> {line key: (selection, xyz)}
-    dims = output_dims(diagnostics, 1.0 if scale is None else scale)
+    With ``pipeline``, ``workers`` chunks are corrected at the same time on threads (numpy
+    releases the interpreter lock in its loops; each chunk's correction depends only on its
+    window), and their records written in file order."""
+    import concurrent.futures as cf
 
-    def correct(c, k, line, window):
+    with open_chunks(in_path) as src:
+        hdr = src.header
+        run = _Pass(trajectory, normal_cell, scale, diagnostics, cancel, options, src.n,
+                    (np.array(hdr.mins[:2], float), np.array(hdr.maxs[:2], float)))
+        dims = run.dims
+        try:
+            with ChunkWriter(out_path, src, {k: _EXTRA_DTYPES[k] for k in dims}) as w, \
+                    _Pipeline(w, pipeline) as pipe, \
+                    (cf.ThreadPoolExecutor(max_workers=workers) if pipeline and workers > 1 else _Inline()) as pool:
+                pending = deque()        # (sequence number, future) of the chunks being corrected
+                seq = [0]
+
+                def finish():
+                    done_seq, fut = pending.popleft()
+                    pipe.write(run.take(fut.result()))
+                    run.release(done_seq)
+                    tick(progress, pipe.n / run.n_file, "intensity")
+
+                def submit(c, window):
+                    seq[0] += 1
+                    pending.append((seq[0], pool.submit(run.emit, w, c, window)))
+                    while len(pending) > max(1, workers if pipeline else 1):
+                        finish()
+
+                run.submit, run.seq = submit, seq
+                for c in pipe.read_ahead(src.chunks(chunk_size)):
+                    run.read(c)
+                run.end()
+                while pending:
+                    finish()
+        except OffsetOverflow:     # coordinates are not changed here
+            raise InputError(f"{in_path}: coordinates outside the header's range") from None
+    return ({"points": run.n_file, **run.info, **run.totals, "dims": list(dims),
+             "normal_cell": float(np.mean([v.cell for v in run.lines.values()]))}, run.lines)
+
+
+class _Inline:
+    """``concurrent.futures``' executor interface, run in the caller (no pipeline)."""
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+    @staticmethod
+    def submit(fn, *args):
+        import concurrent.futures as cf
+
+        f = cf.Future()
+        try:
+            f.set_result(fn(*args))
+        except BaseException as exc:      # re-raised by result(), in order
+            f.set_exception(exc)
+        return f
+
+
+class _Pass:
+    """The state of one pass: the flight lines, the chunks held and admitted, their cells."""
+
+    def __init__(self, trajectory, normal_cell, scale, diagnostics, cancel, options, n_file, bounds):
+        self.trajectory, self.normal_cell, self.scale, self.cancel = trajectory, normal_cell, scale, cancel
+        self.options, self.n_file, self.bounds = options, n_file, bounds
+        self.dims = output_dims(diagnostics, 1.0 if scale is None else scale)
+        self.totals = {"n_clipped": 0, "n_no_normal": 0}
+        self.info = {}
+        self.lines: Dict[int, _Line] = {}
+        self.cells = {}      # (id(chunk), line key) -> the cells of the chunk's points of that line
+        self.parts = {}      # id(chunk) -> {line key: (selection, xyz)}
+        self.held = deque()  # chunks read whose lines' frames are not all known yet
+        self.win = []        # the admitted chunks k-1, k, k+1: chunk k is corrected
+        self.retired = []    # (sequence number of the last correction that reads it, chunk)
+        self.submit = self.seq = None
+
+    # -- reading and admitting, in file order (the caller's thread)
+    def read(self, c):
+        self.parts[id(c)] = _parts(c)
+        for k, (_, xyz) in self.parts[id(c)].items():
+            line = self.lines.setdefault(k, _Line())
+            line.feed(xyz)
+            if not line.ready and line.held >= _normals.FRAME_POINTS:
+                line.settle(self.normal_cell, self.bounds)
+        self.held.append(c)
+        while self.held and all(self.lines[k].ready for k in self.parts[id(self.held[0])]):
+            self.admit(self.held.popleft())
+        if sum(x.n for x in self.held) > _HELD * _normals.FRAME_POINTS:
+            raise _NotLocal()
+
+    def end(self):
+        for line in self.lines.values():      # the file ended: every line's head is complete
+            if not line.ready:
+                line.settle(self.normal_cell, self.bounds)
+        while self.held:
+            self.admit(self.held.popleft())
+        if self.win:
+            self.submit(self.win[-1], self.win[-2:])
+
+    def admit(self, c):
+        """Cells and locality of the next chunk, then the chunk before it is corrected."""
+        for k, line in self.lines.items():
+            if line.ready:     # a line not ready has no points in c (c would be held)
+                ij = _cells(self.parts[id(c)][k][1][:, :2], line) if k in self.parts[id(c)] else _NO_CELLS
+                self.cells[(id(c), k)] = ij
+                _check_locality(line, ij)
+        self.win.append(c)
+        if len(self.win) == 4:
+            self.retired.append((self.seq[0], self.win.pop(0)))
+        if len(self.win) >= 2:
+            self.submit(self.win[-2], list(self.win))
+
+    def release(self, done_seq):
+        """Forget the chunks no correction still to finish reads."""
+        while self.retired and self.retired[0][0] <= done_seq:
+            _, gone = self.retired.pop(0)
+            for k in self.lines:
+                self.cells.pop((id(gone), k), None)
+            self.parts.pop(id(gone), None)
+
+    # -- correcting (any thread; reads only the state of its window)
+    def correct(self, c, k, window):
         """The correction of chunk ``c``'s points of line ``k``, its neighbours in ``window``."""
-        sel, xyz = parts[id(c)][k]
-        xyz_win, first, ij_win = _halo(window, c, k, cells, parts)
-        normals = _window_normals(xyz_win, line, first, xyz.shape[0], ij=ij_win)
+        from .correction import correct_intensity
+
+        sel, xyz = self.parts[id(c)][k]
+        xyz_win, first, ij_win = _halo(window, c, k, self.cells, self.parts)
+        normals = _window_normals(xyz_win, self.lines[k], first, xyz.shape[0], ij=ij_win)
         part = c if isinstance(sel, slice) else c.subset(sel)
         inten = part.dims.get("intensity_original", part.dims.get("intensity"))
         if inten is None:
             raise InputError(f"{part.name or 'the point cloud'} has no Intensity dimension to correct")
-        r = correct_intensity(xyz, part.require_time(), inten, trajectory, check_time=False, normals=normals,
-                              u16_scale=1.0 if scale is None else scale, **options)
-        info.update(reference_range=r.reference_range, extinction=r.extinction)
+        r = correct_intensity(xyz, part.require_time(), inten, self.trajectory, check_time=False, normals=normals,
+                              u16_scale=1.0 if self.scale is None else self.scale, **self.options)
         return sel, r
 
-    def emit(w, c, window):
-        """Correct chunk ``c`` given the neighbouring chunks in ``window``; its output record."""
-        check(cancel)
+    def emit(self, w, c, window):
+        """Correct chunk ``c`` given the neighbouring chunks in ``window``: its output record and
+        what :meth:`take` adds up in file order."""
+        check(self.cancel)
         t = c.require_time()
-        if hasattr(trajectory, "check_covers"):
-            trajectory.check_covers(t, f"points of {c.name or 'the strip'}", time_system=c.time_system)
+        if hasattr(self.trajectory, "check_covers"):
+            self.trajectory.check_covers(t, f"points of {c.name or 'the strip'}", time_system=c.time_system)
         m = c.n
         out = {"intensity_corrected": np.empty(m, np.float32), "intensity": np.empty(m, np.uint16),
                "range_m": np.empty(m, np.float32), "incidence_angle": np.empty(m, np.float32),
                "radiometric_flags": np.empty(m, np.uint8)}
-        for k in parts[id(c)]:
-            line = lines[k]
-            sel, r = correct(c, k, line, window)
-            out["intensity_corrected"][sel] = r.corrected
+        results = []
+        for k in self.parts[id(c)]:
+            sel, r = self.correct(c, k, window)
             out["intensity"][sel] = r.intensity_u16
-            out["range_m"][sel] = r.range
-            out["incidence_angle"][sel] = np.degrees(r.incidence)
             out["radiometric_flags"][sel] = r.flags
-            totals["n_clipped"] += r.n_clipped
-            totals["n_no_normal"] += r.n_no_normal
-            if scale is None:
-                _keep_top(line, r.corrected, n_file)
+            if "intensity_corrected" in self.dims:
+                out["intensity_corrected"][sel] = r.corrected
+            if "range_m" in self.dims:
+                out["range_m"][sel] = r.range
+            if "incidence_angle" in self.dims:
+                out["incidence_angle"][sel] = np.degrees(r.incidence)
+            results.append((k, r.corrected, r.n_clipped, r.n_no_normal, r.reference_range, r.extinction))
         orig = c.dims.get("intensity_original", c.dims.get("intensity"))
         out["intensity_original"] = np.asarray(orig).astype(np.uint16)
-        return w.record(c, dims={"intensity": out["intensity"]}, extra={k: out[k] for k in dims})
+        rec = w.record(c, dims={"intensity": out["intensity"]}, extra={k: out[k] for k in self.dims})
+        return rec, results
 
-    with open_chunks(in_path) as src:
-        n_file = src.n
-        hdr = src.header
-        bounds = (np.array(hdr.mins[:2], float), np.array(hdr.maxs[:2], float))
-        try:
-            with ChunkWriter(out_path, src, {k: _EXTRA_DTYPES[k] for k in dims}) as w, \
-                    _Pipeline(w, pipeline) as pipe:
-                held = deque()       # chunks read whose lines' frames are not all known yet
-                win = []             # the admitted chunks k-1, k, k+1: chunk k is corrected
-
-                def write(c, window):
-                    pipe.write(emit(w, c, window))
-                    tick(progress, pipe.n / n_file, "intensity")
-
-                def admit(c):
-                    """Cells and locality of the next chunk, then the chunk before it is corrected."""
-                    for k, line in lines.items():
-                        if line.ready:     # a line not ready has no points in c (c would be held)
-                            ij = _cells(parts[id(c)][k][1][:, :2], line) if k in parts[id(c)] else _NO_CELLS
-                            cells[(id(c), k)] = ij
-                            _check_locality(line, ij)
-                    win.append(c)
-                    if len(win) == 4:
-                        gone = win.pop(0)
-                        for k in lines:
-                            cells.pop((id(gone), k), None)
-                        parts.pop(id(gone), None)
-                    if len(win) >= 2:
-                        write(win[-2], list(win))
-
-                for c in pipe.read_ahead(src.chunks(chunk_size)):
-                    parts[id(c)] = _parts(c)
-                    for k, (_, xyz) in parts[id(c)].items():
-                        line = lines.setdefault(k, _Line())
-                        line.feed(xyz)
-                        if not line.ready and line.held >= _normals.FRAME_POINTS:
-                            line.settle(normal_cell, bounds)
-                    held.append(c)
-                    while held and all(lines[k].ready for k in parts[id(held[0])]):
-                        admit(held.popleft())
-                    if sum(x.n for x in held) > _HELD * _normals.FRAME_POINTS:
-                        raise _NotLocal()
-                for line in lines.values():      # the file ended: every line's head is complete
-                    if not line.ready:
-                        line.settle(normal_cell, bounds)
-                while held:
-                    admit(held.popleft())
-                if win:
-                    write(win[-1], win[-2:])
-        except OffsetOverflow:     # coordinates are not changed here
-            raise InputError(f"{in_path}: coordinates outside the header's range") from None
-    return ({"points": n_file, **info, **totals, "dims": list(dims),
-             "normal_cell": float(np.mean([v.cell for v in lines.values()]))}, lines)
+    def take(self, done):
+        """The sums of one corrected chunk, in file order; its record."""
+        rec, results = done
+        for k, corrected, n_clipped, n_no_normal, reference_range, extinction in results:
+            self.totals["n_clipped"] += n_clipped
+            self.totals["n_no_normal"] += n_no_normal
+            self.info.update(reference_range=reference_range, extinction=extinction)
+            if self.scale is None:
+                _keep_top(self.lines[k], corrected, self.n_file)
+        return rec
 
 
 _NO_CELLS = np.zeros((0, 2), np.int64)
