@@ -680,7 +680,7 @@ def test_dask_scheduler_parameter_gives_the_local_files(plugin, small_mission, t
     strip = str(small_mission.strip_paths[1])
     common = {"STRIPS": [strip], "TRAJECTORY": str(small_mission.sbet_path)}
     jobs = {"apply": dict(common, CALIBRATION=str(tmp_path / "true.json"), WRITE_CORRECTION=True),
-            "correct_intensity": dict(common), "tpu": dict(common)}
+            "correct_intensity": dict(common, DIAGNOSTICS=True), "tpu": dict(common)}
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
         for alg, params in jobs.items():
             local = run(alg, dict(params, OUTPUT=str(tmp_path / (alg + "_local"))))
@@ -688,6 +688,8 @@ def test_dask_scheduler_parameter_gives_the_local_files(plugin, small_mission, t
             (a,), (b,) = local["STRIPS_OUT"], dask["STRIPS_OUT"]
             assert os.path.basename(a) == os.path.basename(b)
             assert Path(a).read_bytes() == Path(b).read_bytes(), alg
+            if alg == "correct_intensity":        # the diagnostic dimensions asked for, on both paths
+                assert "incidence_angle" in laz_xyz(a).dims and "range_m" in laz_xyz(b).dims
             for key in ("MAX_CORRECTION", "MEDIAN_STD_Z", "MEDIAN_STD_H"):
                 if key in local:
                     assert dask[key] == pytest.approx(local[key], rel=1e-9), (alg, key)

@@ -302,6 +302,38 @@ def test_streamed_intensity_several_flight_lines_and_unordered_points(small_miss
     assert (tmp_path / "stream_s.laz").read_bytes() == (tmp_path / "whole_s.laz").read_bytes()
 
 
+def test_streamed_intensity_heads_of_several_lines_and_a_stray_group(small_mission, setup, tmp_path, monkeypatch):
+    """Two flight lines one after the other, heads shrunk to 4,000 points: the second line's
+    chunks wait for its head in the middle of the file; the bytes are the whole-file ones. A
+    handful of points of another line at the start of a long file hold every chunk (its head
+    never fills): past three heads of points held, the run falls back to the whole-file path."""
+    import lidarcal.radiometry.normals as normals
+    from lidarcal.radiometry.streamed import correct_intensity_file
+
+    _, _, _, traj, _ = setup
+    monkeypatch.setattr(normals, "FRAME_POINTS", 4000)
+    merged = _merged(tmp_path, small_mission.strip_paths[:2])
+    _whole_intensity(tmp_path / "whole.laz", merged, traj)
+    s = correct_intensity_file(merged, tmp_path / "stream.laz", traj, chunk_size=1500)
+    assert s["streamed"]
+    assert (tmp_path / "stream.laz").read_bytes() == (tmp_path / "whole.laz").read_bytes()
+    n1 = read_las(small_mission.strip_paths[0]).n
+    assert n1 > 3 * 4000
+    stray = tmp_path / "stray"
+    stray.mkdir()
+    odd = _merged(stray, small_mission.strip_paths[:2],
+                  order=lambda n: np.concatenate([np.arange(n1, n1 + 100), np.arange(n1)]))
+    _whole_intensity(tmp_path / "whole_odd.laz", odd, traj)
+    s = correct_intensity_file(odd, tmp_path / "stream_odd.laz", traj, chunk_size=1500)
+    assert not s["streamed"]
+    assert (tmp_path / "stream_odd.laz").read_bytes() == (tmp_path / "whole_odd.laz").read_bytes()
+    import lidarcal.radiometry.streamed as streamed
+    monkeypatch.setattr(streamed, "_HELD", 10 ** 6)       # no limit: everything waits for the end
+    s = correct_intensity_file(odd, tmp_path / "stream_odd2.laz", traj, chunk_size=1500)
+    assert s["streamed"]                                  # so the limit was what made it fall back
+    assert (tmp_path / "stream_odd2.laz").read_bytes() == (tmp_path / "whole_odd.laz").read_bytes()
+
+
 @pytest.mark.parametrize("n", [1, 2, 3, 17, 1000, 12_345, 100_001])
 def test_percentile_from_the_top_values_is_numpys(n):
     from lidarcal.radiometry.streamed import _quantile_from_top

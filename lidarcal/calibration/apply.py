@@ -90,7 +90,7 @@ def bias_refinement(result) -> Optional[np.ndarray]:
 
 
 def apply_calibration(strip, trajectory, result: CalibrationResult, dt: Optional[float] = None,
-                      return_geometry: bool = False, workers: int = 2, chunk: int = 250_000,
+                      return_geometry: bool = False, workers: int = 2, chunk: int = 65_536,
                       trajectory_errors: bool = False):
     """Habib Eq. 13 on every point of ``strip``: returns ``(xyz_corrected (N,3), correction (N,3))``
     (and the per-point :class:`lidarcal.trajectory.Geometry` when ``return_geometry``).
@@ -99,7 +99,9 @@ def apply_calibration(strip, trajectory, result: CalibrationResult, dt: Optional
     (docs/conventions.md Section 1, :func:`fast_geometry`), or the full-attitude geometry when the
     calibration used it (:func:`model_of`); ``xyz_corrected = xyz - correction``.
     The points are processed in chunks of ``chunk`` on ``workers`` threads (numpy releases the
-    GIL; the result does not depend on either).
+    GIL; the result does not depend on either). The default chunk keeps each pass's arrays in
+    the processor's cache: a 500,000-point strip took 45 ms on two threads, against 66 to 97 ms
+    in chunks of 250,000 (docs/scale.md).
 
     ``trajectory_errors``: also remove the GNSS/INS errors the calibration estimated for this
     strip (``trajectory_errors`` of calibration.json, :func:`trajectory_error_at`: the strip
