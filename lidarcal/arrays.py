@@ -3,6 +3,11 @@
 numpy reduces an (n, k) array over axis 0 row by row, which is about ten times slower than
 reducing each column on its own (measured: 7.4 ms against 0.5 ms for 500 000 x 2 integers).
 Minimum and maximum are exact whatever the order, so the column-wise ones return the same values.
+
+Element-wise arithmetic over long arrays runs faster in blocks that stay in the processor's
+cache (:func:`blocks`): each pass then reads what the previous one wrote from the cache, not
+from memory (measured 0.55 to 0.6 x the time of whole arrays on 500,000 points). The results
+are the same numbers, element by element.
 """
 from __future__ import annotations
 
@@ -17,3 +22,8 @@ def col_min(a, ncols: int = 0) -> np.ndarray:
 def col_max(a, ncols: int = 0) -> np.ndarray:
     """``a[:, :ncols].max(axis=0)`` (all columns when ``ncols`` is 0), column by column."""
     return np.array([a[:, j].max() for j in range(ncols or a.shape[1])])
+
+
+def blocks(n: int, size: int):
+    """``(start, stop)`` of the consecutive blocks of at most ``size`` of ``range(n)``."""
+    return ((a, min(a + size, n)) for a in range(0, n, size))

@@ -225,3 +225,11 @@ def test_column_extremes_are_numpys():
         np.testing.assert_array_equal(col_max(a), a.max(axis=0))
         assert col_min(a).dtype == a.min(axis=0).dtype
     np.testing.assert_array_equal(col_min(floats, 2), floats[:, :2].min(axis=0))
+
+
+def test_blocks_cover_the_range_once():
+    from lidarcal.arrays import blocks
+
+    assert list(blocks(10, 4)) == [(0, 4), (4, 8), (8, 10)]
+    assert list(blocks(8, 4)) == [(0, 4), (4, 8)]
+    assert list(blocks(0, 4)) == []

@@ -32,6 +32,7 @@ from typing import Optional
 import numpy as np
 
 from .. import atmosphere
+from ..arrays import blocks
 from ..errors import InputError
 from ..progress import check, tick
 from .normals import grid_normals
@@ -99,11 +100,7 @@ def _as_points(xyz, gps_time, intensity):
     return xyz, t, inten
 
 
-_BLOCK = 65_536    # points a block of the point-wise arithmetic (measured: 0.6 x the time of whole arrays)
-
-
-def _blocks(n):
-    return ((a, min(a + _BLOCK, n)) for a in range(0, n, _BLOCK))
+_BLOCK = 65_536    # points a block of the point-wise arithmetic (lidarcal.arrays.blocks)
 
 
 def correct_intensity(xyz, gps_time, intensity, trajectory, *, visibility_km: float = 23.0,
@@ -134,7 +131,7 @@ def correct_intensity(xyz, gps_time, intensity, trajectory, *, visibility_km: fl
     # point by point, in blocks that stay in the processor's cache (the same numbers as whole arrays)
     vec = np.empty((n, 3))
     rng = np.empty(n)
-    for a, b in _blocks(n):
+    for a, b in blocks(n, _BLOCK):
         np.subtract(xyz[a:b], trajectory.position(t[a:b]), out=vec[a:b])
         np.sqrt(np.einsum("ij,ij->i", vec[a:b], vec[a:b]), out=rng[a:b])
         if np.any(rng[a:b] <= 0) or not np.all(np.isfinite(rng[a:b])):
@@ -175,7 +172,7 @@ def correct_intensity(xyz, gps_time, intensity, trajectory, *, visibility_km: fl
     corrected = np.empty(n, np.float32)
     has_normal = np.empty(n, bool)
     clipped = np.empty(n, bool)
-    for a, b in _blocks(n):
+    for a, b in blocks(n, _BLOCK):
         cos_t = np.abs(np.einsum("ij,ij->i", vec[a:b], normals[a:b]))       # NaN where no normal
         cos_t /= rng[a:b]
         np.isfinite(cos_t, out=has_normal[a:b])

@@ -9,7 +9,7 @@ cells; the normal is the eigenvector of the smallest eigenvalue of the block's c
 oriented upwards (n_z >= 0). Every point takes the normal of its cell's block, so the fit
 window is ``3 * cell`` wide (default ``cell`` gives ~4 points per cell, ~36 per block).
 
-The grid and the moment centre (decision where the spec is silent, docs/scale.md Section 2):
+The grid and the moment centre (decision where the spec is silent, docs/radiometry.md):
 they come from the *head* of the cloud, its first :data:`FRAME_POINTS` points in file order
 (:func:`normal_frame`): the cell size from their density, the grid origin at their minimum x, y
 and the centre at their mean. A cloud of at most that many points uses all its points, as
@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..arrays import col_min
+from ..arrays import blocks, col_min
 from ..errors import InputError
 
 FRAME_POINTS = 1_000_000     # the head of a cloud that fixes its normal grid (module docstring)
@@ -42,8 +42,7 @@ def default_cell(xy: np.ndarray, points_per_cell: float = 4.0) -> float:
 
 
 def default_cell_from_sample(sub, step, points_per_cell=4.0) -> float:
-    """:func:`default_cell` from its subsample ``sub = xy[::step]`` (also the streamed
-    correction's first pass, :mod:`lidarcal.radiometry.streamed`)."""
+    """:func:`default_cell` from its subsample ``sub = xy[::step]``."""
     m = sub.shape[0]
     mn, mx = sub.min(axis=0), sub.max(axis=0)
     span = np.maximum(mx - mn, 1e-6)
@@ -192,11 +191,11 @@ def normals_from_moments(S, p, inverse, min_points, max_rms, max_offset):
     K = S.shape[1]
     normal = np.empty((K, 3))
     d_cell = np.empty(K)
-    for a, b in _blocks(K, _CELL_BLOCK):       # in blocks that stay in cache (the same numbers)
+    for a, b in blocks(K, _CELL_BLOCK):       # in blocks that stay in cache (the same numbers)
         normal[a:b], d_cell[a:b] = _cell_planes(S[:, a:b], min_points, max_rms)
     n = inverse.shape[0]
     out = np.empty((n, 3))
-    for a, b in _blocks(n, _POINT_BLOCK):
+    for a, b in blocks(n, _POINT_BLOCK):
         idx = inverse[a:b]
         o = np.take(normal, idx, axis=0)          # normal[inverse] (np.take: the same rows, faster)
         # distance of each point from its block's plane: |n . p - n . centroid|
@@ -210,12 +209,8 @@ def normals_from_moments(S, p, inverse, min_points, max_rms, max_offset):
     return out
 
 
-_CELL_BLOCK = 32_768
+_CELL_BLOCK = 32_768      # cells, and points, a block (lidarcal.arrays.blocks)
 _POINT_BLOCK = 65_536
-
-
-def _blocks(n, size):
-    return ((a, min(a + size, n)) for a in range(0, n, size))
 
 
 def _cell_planes(S, min_points, max_rms):
