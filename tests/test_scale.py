@@ -404,3 +404,30 @@ def test_streamed_apply_with_trajectory_errors(setup, tmp_path):
     write_las(tmp_path / "whole.laz", strip, xyz=xyz)
     apply_calibration_file(src, tmp_path / "stream.laz", traj, res, trajectory_errors=True, chunk_size=13_000)
     assert (tmp_path / "stream.laz").read_bytes() == (tmp_path / "whole.laz").read_bytes()
+
+
+@pytest.mark.parametrize("las,traj,crs,local", [
+    ("leeward/points.las", "leeward/sbet.out", "EPSG:32611", 400),
+    ("ncalm-titan/112-one-scan-cycle.laz", "ncalm-titan/112-trajectory.txt", None, 4000)])
+def test_streamed_intensity_on_the_real_samples(real_data, tmp_path, monkeypatch, las, traj, crs, local):
+    """Real files (LAS 1.2 format 3 from an SBET; LAS 1.4 with extra dimensions from a text
+    trajectory): the one-pass correction writes the whole-file bytes, with the head whole or
+    shrunk below the file (chunks wait for it), with and without diagnostics. Chunks shorter
+    than ``local`` points are not local enough for the halo and fall back to the whole-file
+    path; on the Titan scan cycle that is most of the cycle (the sweeps come back over the same
+    cells), which the check finds."""
+    import lidarcal.radiometry.normals as normals
+    from lidarcal.radiometry.streamed import correct_intensity_file
+
+    src = real_data / las
+    s = read_las(src)
+    tr = read_trajectory(real_data / traj, crs=s.crs or crs, time_system=s.time_system)
+    for head, diag in ((normals.FRAME_POINTS, False), (s.n // 3, True)):
+        monkeypatch.setattr(normals, "FRAME_POINTS", head)
+        r = _whole_intensity(tmp_path / f"whole{head}.laz", src, tr, diagnostics=diag)
+        assert 0 < r.n_no_normal < s.n          # sparse real points: some get a normal, some do not
+        for chunk in (local // 2, local, s.n):
+            out = tmp_path / f"stream{head}_{chunk}.laz"
+            got = correct_intensity_file(src, out, tr, chunk_size=chunk, diagnostics=diag)
+            assert got["streamed"] == (chunk >= local) and got["points"] == s.n
+            assert out.read_bytes() == (tmp_path / f"whole{head}.laz").read_bytes()
