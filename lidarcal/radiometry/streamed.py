@@ -474,6 +474,8 @@ class _Pass:
         self.totals = {"n_clipped": 0, "n_no_normal": 0}
         self.info = {}
         self.lines: Dict[int, _Line] = {}
+        # keyed by id(chunk): safe because a chunk is referenced (held, in the window, or in a
+        # pending correction's window) until release() removes its entries
         self.cells = {}      # (id(chunk), line key) -> the cells of the chunk's points of that line
         self.parts = {}      # id(chunk) -> {line key: (selection, xyz)}
         self.held = deque()  # chunks read whose lines' frames are not all known yet
