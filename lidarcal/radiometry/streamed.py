@@ -61,7 +61,7 @@ class _Line:
     """One flight line (point source id): its head until the frame is known, then the frame."""
 
     n: int = 0
-    head: list = field(default_factory=list)     # the first normals.FRAME_POINTS points (copies)
+    head: list = field(default_factory=list)     # the first normals.FRAME_POINTS points (views)
     held: int = 0
     cell: float = float("nan")
     lo: Optional[np.ndarray] = None              # grid origin (x, y)
@@ -87,10 +87,10 @@ class _Line:
         self.cell, self.lo, self.c0 = normal_frame(np.concatenate(self.head), normal_cell)
         self.head, self.ready = [], True
         lo, hi = bounds
+        if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(hi >= lo)):
+            lo = hi = self.lo          # a broken header: a one-cell bitmap (every chunk falls back)
         self.b0 = np.floor((lo - self.lo) / self.cell).astype(np.int64) + 1
         span = np.floor((hi - lo) / self.cell).astype(np.int64) + 3
-        if not np.all(np.isfinite(span)) or np.any(span < 1):
-            span = np.array([1, 1])
         w, h = int(span[0]), int(span[1])
         self.g = max(1, int(math.ceil(math.sqrt(w * h / _BITMAP_CELLS))))
         self.seen = np.zeros((h // self.g + 3, w // self.g + 3), bool)
@@ -195,19 +195,19 @@ def _halo(window, c, k, cells, parts):
     own = cells[(id(c), k)]
     lo = col_min(own) - 1
     hi = col_max(own) + 1
-    xyzs, ijs = [], []
+    xyzs, ijs, before = [], [], 0
     for x in window:
         if k not in parts[id(x)]:
             continue
         xyz = parts[id(x)][k][1]
         ij = cells[(id(x), k)]
-        if x is not c:
+        if x is c:
+            before = sum(a.shape[0] for a in xyzs)
+        else:
             keep = np.flatnonzero(_in_box(ij, lo, hi, 0, 0))
             xyz, ij = np.take(xyz, keep, axis=0), np.take(ij, keep, axis=0)
         xyzs.append(xyz)
         ijs.append(ij)
-    at = next(i for i, x in enumerate(x for x in window if k in parts[id(x)]) if x is c)
-    before = sum(a.shape[0] for a in xyzs[:at])
     if len(xyzs) == 1:
         return xyzs[0], 0, ijs[0]
     return np.concatenate(xyzs), before, np.concatenate(ijs)
@@ -314,9 +314,7 @@ def correct_intensity_file(in_path, out_path, trajectory, chunk_size: int = DEFA
     if options.get("normals") is not None or np.ndim(options.get("prf")) > 0:
         raise InputError("the streamed intensity correction takes a scalar --prf and fitted normals")
     options = dict(options)
-    normal_cell = options.pop("normal_cell", None)
-    if normal_cell is not None and not normal_cell > 0:
-        raise InputError(f"normal cell size must be positive, got {normal_cell}")
+    normal_cell = options.pop("normal_cell", None)      # checked by normals.normal_frame
     try:
         s, lines = _main_pass(in_path, out_path, trajectory, chunk_size, normal_cell, None, diagnostics,
                               progress, cancel, options)
@@ -425,10 +423,12 @@ def _main_pass(in_path, out_path, trajectory, chunk_size, normal_cell, scale, di
                     run.release(done_seq)
                     tick(progress, pipe.n / run.n_file, "intensity")
 
+                in_flight = workers if pipeline and workers > 1 else 1
+
                 def submit(c, window):
                     seq[0] += 1
                     pending.append((seq[0], pool.submit(run.emit, w, c, window)))
-                    while len(pending) > max(1, workers if pipeline else 1):
+                    while len(pending) > in_flight:
                         finish()
 
                 run.submit, run.seq = submit, seq

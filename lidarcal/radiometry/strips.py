@@ -99,12 +99,12 @@ def write_corrected_strip(path, strip, result: IntensityResult, xyz=None, diagno
     from ..io.las import write_las
 
     orig = strip.dims.get("intensity_original", strip.dims.get("intensity"))
-    extra = {
-        "intensity_corrected": result.corrected.astype(np.float32),
-        "intensity_original": np.asarray(orig).astype(np.uint16),
-        "incidence_angle": np.degrees(result.incidence).astype(np.float32),
-        "range_m": result.range.astype(np.float32),
-        "radiometric_flags": result.flags.astype(np.uint8),
+    make = {     # only the dimensions written are computed
+        "intensity_corrected": lambda: result.corrected.astype(np.float32),
+        "intensity_original": lambda: np.asarray(orig).astype(np.uint16),
+        "incidence_angle": lambda: np.degrees(result.incidence).astype(np.float32),
+        "range_m": lambda: result.range.astype(np.float32),
+        "radiometric_flags": lambda: result.flags.astype(np.uint8),
     }
-    extra = {k: extra[k] for k in output_dims(diagnostics, result.u16_scale)}
+    extra = {k: make[k]() for k in output_dims(diagnostics, result.u16_scale)}
     return write_las(path, strip, xyz=xyz, dims={"intensity": result.intensity_u16}, extra_dims=extra)
