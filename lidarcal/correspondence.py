@@ -39,6 +39,7 @@ import numpy as np
 from scipy.spatial import Delaunay, QhullError, cKDTree
 
 from .arrays import col_max, col_min
+from .delaunay import delaunay
 
 log = logging.getLogger(__name__)
 
@@ -105,18 +106,18 @@ def triangulate(xy: np.ndarray) -> Delaunay:
 
 
 class ShiftedTIN:
-    """A Delaunay TIN of ``xy`` (:func:`scipy.spatial.Delaunay`) that keeps only its points,
-    ``simplices`` and ``neighbors`` (what :func:`point_to_patch` uses), with its own point
-    location (:meth:`find_simplex`).
+    """A Delaunay TIN of ``xy`` (:func:`lidarcal.delaunay.delaunay`: CDT, or qhull) that keeps
+    only its points, ``simplices`` and ``neighbors`` (what :func:`point_to_patch` uses), with its
+    own point location (:meth:`find_simplex`).
 
     Decisions:
 
-    - qhull runs on ``xy - shift`` (``shift`` the floor of the mean). At map coordinates
-      (5e6 m) the lifted points of qhull lose precision and it silently leaves about a quarter
+    - The triangulation runs on ``xy - shift`` (``shift`` the floor of the mean). At map
+      coordinates (5e6 m) the lifted points of qhull lose precision and it silently leaves about a quarter
       of the points out of the triangulation ("coplanar"), and it is twice as slow; the
       subtraction of the nearby whole-metre ``shift`` is exact in floating point for map
       coordinates (Sterbenz), so the TIN is the Delaunay triangulation of all the points.
-    - The Delaunay object is not kept: its hyperplane ``equations`` and barycentric
+    - No scipy Delaunay object is kept: its hyperplane ``equations`` and barycentric
       ``transform`` (80 bytes a triangle) made up most of the calibration's memory (a TIN per
       tile, kept for all iterations). :meth:`find_simplex` walks instead (a visibility walk,
       vectorised over the points: into the neighbour opposite the most negative barycentric
@@ -136,11 +137,7 @@ class ShiftedTIN:
 
         xy = np.asarray(xy, float)[:, :2]
         self.shift = np.floor(xy.mean(axis=0)) if xy.size else np.zeros(2)
-        tin = Delaunay(xy - self.shift)
-        self.points = tin.points
-        self.simplices = tin.simplices
-        self.neighbors = tin.neighbors
-        del tin
+        self.points, self.simplices, self.neighbors = delaunay(xy - self.shift)
         # start triangles: a coarse grid of about two vertices a cell, every cell pointing to a
         # triangle at a vertex in it (or in the nearest cell that has one)
         lo = col_min(self.points)

@@ -64,11 +64,13 @@ def test_partial_sums_on_touched_unknowns_equal_the_full_sums():
 
 def test_shifted_tin_keeps_every_point_and_finds_scipys_triangles():
     """qhull at map coordinates (5e6 m) silently leaves points out of the TIN ("coplanar" after
-    the lift); the shifted TIN is the Delaunay of the same points near the origin, and its walk
-    finds the triangle scipy's find_simplex finds (or, on an edge, one that holds the point too)."""
+    the lift); the shifted TIN is the Delaunay of the same points near the origin (the same
+    triangles as qhull's there; on a grid, where four points share a circle, another valid
+    Delaunay: tests/test_delaunay.py), and its walk finds a triangle that holds the point,
+    inside the hull exactly where scipy's find_simplex finds one."""
     from scipy.spatial import Delaunay
 
-    from lidarcal.correspondence import ShiftedTIN
+    from lidarcal.correspondence import ShiftedTIN, _barycentric
 
     r = np.random.default_rng(0)
     for grid in (False, True):      # random points, and a grid (cocircular ties, collinear hull)
@@ -76,18 +78,20 @@ def test_shifted_tin_keeps_every_point_and_finds_scipys_triangles():
         if grid:
             xy = np.unique(np.round(xy * 2.0) / 2.0, axis=0)
         tin = ShiftedTIN(xy)
-        from lidarcal.correspondence import _barycentric
         assert np.unique(tin.simplices).size == xy.shape[0]
         ref = Delaunay(xy - tin.shift)
-        assert {tuple(s) for s in np.sort(tin.simplices, 1)} == {tuple(s) for s in np.sort(ref.simplices, 1)}
+        same = {tuple(s) for s in np.sort(tin.simplices, 1)} == {tuple(s) for s in np.sort(ref.simplices, 1)}
+        assert same or grid
         q = np.vstack([xy[:800] + r.normal(0, 0.3, (800, 2)), xy.min(axis=0) - 5.0 + r.random((100, 2)) * 60.0])
         s = tin.find_simplex(q)
         s_ref = ref.find_simplex(q - tin.shift)
         assert np.array_equal(s >= 0, s_ref >= 0)
-        for k in np.flatnonzero(s != s_ref):      # only ties: both triangles hold the point
-            for t in (s[k], s_ref[k]):
-                assert np.all(np.array(_barycentric(tin.points, tin.simplices[[t]], q[[k]] - tin.shift)) >= -1e-9)
-        assert np.mean(s == s_ref) > 0.97
+        k = np.flatnonzero(s >= 0)
+        assert np.all(np.array(_barycentric(tin.points, tin.simplices[s[k]], q[k] - tin.shift)) >= -1e-9)
+        if same:
+            t_ref = np.sort(ref.simplices[s_ref[k]], 1)
+            t_got = np.sort(tin.simplices[s[k]], 1)
+            assert np.mean(np.all(t_ref == t_got, axis=1)) > 0.97      # the rest: ties on an edge
 
 
 def test_slim_reader_matches_whole_file_reader(small_mission):
