@@ -68,22 +68,23 @@ def delaunay(xy) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
     triangle opposite each vertex (-1 at the hull), as ``scipy.spatial.Delaunay``. Module
     docstring for the rules; raises ``QhullError`` / ``ValueError`` as scipy does."""
     p = np.ascontiguousarray(np.asarray(xy, float)[:, :2])
-    if _cdt is not None and p.shape[0] >= 3 and np.isfinite(p).all():
-        keep = None
+    if p.shape[0] == 0 or not np.isfinite(p).all():
+        tin = Delaunay(p)                       # raises ValueError, as scipy does
+        return tin.points, tin.simplices, tin.neighbors
+    # duplicates first (0.2 ms a tile): CDT refuses them, qhull would keep any one of them
+    keep = _first_unique(p)
+    q = p if keep.size == p.shape[0] else np.ascontiguousarray(p[keep])
+    simplices = None
+    if _cdt is not None and q.shape[0] >= 3:
         try:
-            simplices, nb = _cdt_arrays(p)
-        except RuntimeError:      # "Duplicate vertex detected": triangulate the first of each
-            keep = _first_unique(p)
-            try:
-                simplices, nb = _cdt_arrays(np.ascontiguousarray(p[keep]))
-            except RuntimeError:  # any other refusal of CDT: qhull decides
-                simplices = np.zeros((0, 3), np.int64)
-        if simplices.shape[0]:
-            return p, (simplices if keep is None else keep.astype(np.intc)[simplices]), nb
-    if p.shape[0] and np.isfinite(p).all():
-        keep = _first_unique(p)
-        if keep.size < p.shape[0]:       # qhull would keep any one of the duplicates
-            tin = Delaunay(p[keep])
-            return p, keep.astype(np.intc)[tin.simplices], tin.neighbors
-    tin = Delaunay(p)
-    return tin.points, tin.simplices, tin.neighbors
+            simplices, nb = _cdt_arrays(q)
+        except RuntimeError:                    # any refusal of CDT: qhull decides
+            simplices = None
+        if simplices is not None and not simplices.shape[0]:
+            simplices = None                    # collinear: qhull's error and message
+    if simplices is None:
+        tin = Delaunay(q)
+        simplices, nb = tin.simplices, tin.neighbors
+    if q is not p:
+        simplices = keep.astype(np.intc)[simplices]
+    return p, simplices, nb

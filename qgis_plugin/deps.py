@@ -6,10 +6,12 @@ A missing package therefore turns into a ``QgsProcessingException`` whose messag
 action that installs it, never into a plugin that fails to load.
 
 Decision (docs/qgis.md, "Dependencies"): the only packages the plugin ever installs are the
-pure-LAS ones QGIS does not ship, :data:`PINS` (laspy and its LAZ backend lazrs), with the
-Python that QGIS runs::
+pure-LAS ones QGIS does not ship, :data:`PINS` (laspy and its LAZ backend lazrs), and the
+optional :data:`OPTIONAL_PINS` (pythoncdt, the calibration's faster TIN), with the Python that
+QGIS runs::
 
     <python> -m pip install --no-deps --only-binary=:all: --target <profile>/python/lidarcal-packages PINS
+    <python> -m pip install --no-deps --only-binary=:all: --target <same folder> OPTIONAL_PINS
 
 into a folder of the QGIS profile that :func:`add_packages_dir` puts on ``sys.path`` when the
 plugin loads. ``--no-deps`` keeps pip from touching numpy; ``--target`` needs no write access to
@@ -30,6 +32,12 @@ import time
 #: (Python >= 3.8), lazrs 0.6.2 has binary wheels for CPython 3.9 - 3.13 on Windows (win_amd64),
 #: macOS (x86_64, arm64) and Linux (manylinux2014). Checked: docs/qgis.md, "Dependencies".
 PINS = ("laspy==2.5.4", "lazrs==0.6.2")
+#: Optional, installed after :data:`PINS` where this system has a wheel (CPython >= 3.10 on
+#: Windows, macOS, and Linux with glibc >= 2.27): CDT, the faster TIN of the calibration
+#: (lidarcal/delaunay.py; the same triangles as scipy's qhull for points in general position, so
+#: the plugin's calibration equals the command line's). Without it qhull runs; its failure to
+#: install is reported in the log and is not an error.
+OPTIONAL_PINS = ("pythoncdt==2.0.2",)
 #: import names the installer provides
 INSTALLABLE = ("laspy", "lazrs")
 #: never installed, upgraded or shadowed by the plugin (they come with QGIS)
@@ -77,8 +85,8 @@ def packages_dir():
 def add_packages_dir(folder=None):
     """Put the installer's folder first on ``sys.path`` (once); returns it, or None if absent.
 
-    Called when the plugin loads, before anything imports laspy. It holds laspy and lazrs only
-    (``--no-deps``), so nothing QGIS ships (numpy, scipy, GDAL, pyproj) can be shadowed.
+    Called when the plugin loads, before anything imports laspy. It holds laspy and lazrs (and
+    pythoncdt) only (``--no-deps``), so nothing QGIS ships (numpy, scipy, GDAL, pyproj) can be shadowed.
     """
     folder = folder or packages_dir()
     if not os.path.isdir(folder):
@@ -247,7 +255,8 @@ def explain_pip_failure(rc, text, target, find_links=None):
 
 
 def install(progress=None, cancel=None, log=None, find_links=None, python=None, target=None, timeout=600):
-    """Install :data:`PINS` into :func:`packages_dir` with the QGIS Python's pip; returns a dict.
+    """Install :data:`PINS`, then :data:`OPTIONAL_PINS` where this system has wheels of them, into
+    :func:`packages_dir` with the QGIS Python's pip; returns a dict (``pins``: what was installed).
 
     ``progress(fraction, message)``, ``cancel()`` -> True to stop, ``log(line)`` per pip line.
     pip writes into a temporary folder beside the target that replaces it only when the
@@ -265,32 +274,25 @@ def install(progress=None, cancel=None, log=None, find_links=None, python=None, 
     python = python or find_python()
     say(0.05, "using %s" % python)
     tmp = tempfile.mkdtemp(prefix="." + os.path.basename(target) + ".", suffix=".part", dir=parent)
-    cmd = [python, "-m", "pip", "install", "--no-deps", "--only-binary=:all:", "--no-input",
-           "--disable-pip-version-check", "--no-warn-script-location", "--progress-bar", "off",
-           "--target", tmp] + list(PINS)
-    if find_links:
-        cmd += ["--find-links", str(find_links)]
     text = []
+    installed = list(PINS)
     try:
-        with subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                              env=_env(), **_no_window()) as proc:
-            start, done = time.time(), 0.05
-            for line in proc.stdout:
-                text.append(line)
-                if log is not None:
-                    log(line.rstrip())
-                if line.startswith(("Collecting", "Downloading", "Processing", "Installing", "Successfully")):
-                    done = min(done + 0.15, 0.85)
-                    say(done, line.strip()[:120])
-                if (cancel is not None and cancel()) or time.time() - start > timeout:
-                    proc.kill()
-                    proc.wait()
-                    raise DependencyError("installation %s; nothing was changed" % (
-                        "cancelled by the user" if cancel is not None and cancel() else
-                        "stopped after %d s" % timeout))
-            rc = proc.wait()
+        rc = _pip(python, tmp, PINS, find_links, text, log, say, cancel, timeout, (0.05, 0.7))
         if rc != 0:
             raise DependencyError(explain_pip_failure(rc, "".join(text), target, find_links))
+        extra = []
+        rc = _pip(python, tmp, OPTIONAL_PINS, find_links, extra, log, say, cancel, timeout, (0.7, 0.85))
+        text += extra
+        if rc == 0:
+            installed += list(OPTIONAL_PINS)
+        else:
+            why = next((ln.strip() for ln in reversed(extra) if ln.strip().upper().startswith("ERROR")),
+                       "pip exit %s" % rc)
+            note = ("optional %s not installed (%s): the calibration builds its TINs with scipy's qhull "
+                    "instead, which is slower" % (", ".join(OPTIONAL_PINS), why))
+            text.append(note + "\n")
+            if log is not None:
+                log(note)
         got = sorted(os.listdir(tmp))
         bad = [n for n in got if n.split("-")[0].split(".")[0].lower() in NEVER_INSTALL]
         if bad:  # --no-deps makes this impossible; keep the promise checked anyway
@@ -309,8 +311,36 @@ def install(progress=None, cancel=None, log=None, find_links=None, python=None, 
     add_packages_dir(target)
     for name in INSTALLABLE:  # a failed earlier import may be cached as absent
         sys.modules.pop(name, None)
-    say(1.0, "installed %s into %s" % (", ".join(PINS), target))
-    return {"target": target, "python": python, "pins": list(PINS), "versions": versions, "log": "".join(text)}
+    say(1.0, "installed %s into %s" % (", ".join(installed), target))
+    return {"target": target, "python": python, "pins": installed, "versions": versions, "log": "".join(text)}
+
+
+def _pip(python, folder, pins, find_links, text, log, say, cancel, timeout, span):
+    """Run ``pip install --no-deps --only-binary=:all: --target folder pins``; its lines go to
+    ``text`` and ``log``, progress within ``span``. Returns pip's exit code; a cancel or the
+    timeout raises :class:`DependencyError`."""
+    cmd = [python, "-m", "pip", "install", "--no-deps", "--only-binary=:all:", "--no-input",
+           "--disable-pip-version-check", "--no-warn-script-location", "--progress-bar", "off",
+           "--target", folder] + list(pins)
+    if find_links:
+        cmd += ["--find-links", str(find_links)]
+    with subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                          env=_env(), **_no_window()) as proc:
+        start, done = time.time(), span[0]
+        for line in proc.stdout:
+            text.append(line)
+            if log is not None:
+                log(line.rstrip())
+            if line.startswith(("Collecting", "Downloading", "Processing", "Installing", "Successfully")):
+                done = min(done + 0.15, span[1])
+                say(done, line.strip()[:120])
+            if (cancel is not None and cancel()) or time.time() - start > timeout:
+                proc.kill()
+                proc.wait()
+                raise DependencyError("installation %s; nothing was changed" % (
+                    "cancelled by the user" if cancel is not None and cancel() else
+                    "stopped after %d s" % timeout))
+        return proc.wait()
 
 
 CHECK = ("import sys; sys.path.insert(0, sys.argv[1]); import json, numpy, laspy, lazrs; "

@@ -122,9 +122,9 @@ class WorkflowDialog(QDialog):
         # the packages QGIS does not ship (laspy, lazrs): status and the one-click installer
         self.deps_status = QLabel()
         self.install_btn = QPushButton("Install missing packages")
-        self.install_btn.setToolTip("Installs the pinned laspy and lazrs with the Python that QGIS runs into "
-                                    "this QGIS profile (pip --no-deps --target); numpy, scipy, GDAL and pyproj "
-                                    "are never touched")
+        self.install_btn.setToolTip("Installs the pinned laspy and lazrs (and, where it has wheels, the "
+                                    "optional pythoncdt) with the Python that QGIS runs into this QGIS profile "
+                                    "(pip --no-deps --target); numpy, scipy, GDAL and pyproj are never touched")
         self.install_btn.clicked.connect(self.run_install)
         drow = QHBoxLayout()
         drow.addWidget(self.deps_status, 1)

@@ -137,21 +137,22 @@ def test_installer_puts_pinned_laspy_lazrs_in_the_profile_and_nothing_else(qp):
     from qgis_plugin import deps
     res, proc, data = qp.install
     target = qp.profile / "python" / "lidarcal-packages"
-    assert res["TARGET"] == str(target) and res["INSTALLED"] == ",".join(deps.PINS)
+    assert res["TARGET"] == str(target) and res["INSTALLED"] == ",".join(deps.PINS + deps.OPTIONAL_PINS)
     tops = {n.split("-")[0].split(".")[0].lower() for n in os.listdir(target)}
-    assert {"laspy", "lazrs"} <= tops and not tops & {"numpy", "scipy", "osgeo", "gdal", "pyproj"}
+    assert {"laspy", "lazrs", "pythoncdt"} <= tops and not tops & {"numpy", "scipy", "osgeo", "gdal", "pyproj"}
     assert {n for n in os.listdir(target) if n.endswith(".dist-info")} == {
-        "laspy-2.5.4.dist-info", "lazrs-0.6.2.dist-info"}
+        "laspy-2.5.4.dist-info", "lazrs-0.6.2.dist-info", "pythoncdt-2.0.2.dist-info"}
     # nothing half-written is left beside it
     assert not [n for n in os.listdir(target.parent) if n.startswith(".lidarcal-packages")]
     log = "\n".join(data["log"]["info"])
-    assert "Successfully installed laspy-2.5.4 lazrs-0.6.2" in log
+    assert "Successfully installed laspy-2.5.4 lazrs-0.6.2" in log and "Successfully installed pythoncdt-2.0.2" in log
     assert "installed with %s" % QGIS_PYTHON in log
 
 
 def test_offline_reinstall_from_a_wheel_folder_replaces_the_folder(qp):
     """No index at all (PIP_NO_INDEX): FORCE + 'Folder of downloaded wheels' (--find-links) installs
-    the same pins and swaps the folder in; nothing is left beside it."""
+    the same pins and swaps the folder in; nothing is left beside it. Without the optional
+    pythoncdt wheel in the folder, the install succeeds and says that qhull will be used."""
     from qgis_plugin import deps
     wheels = qp.root / "wheels"
     subprocess.run([QGIS_PYTHON, "-m", "pip", "download", "-q", "--no-deps", "--only-binary=:all:", "-d",
@@ -164,8 +165,18 @@ def test_offline_reinstall_from_a_wheel_folder_replaces_the_folder(qp):
     assert not (target / "stale.txt").exists()  # a new folder, swapped in whole
     assert {n for n in os.listdir(target) if n.endswith(".dist-info")} == {
         "laspy-2.5.4.dist-info", "lazrs-0.6.2.dist-info"}
+    assert "optional pythoncdt==2.0.2 not installed" in "\n".join(data["log"]["info"])
     assert not [n for n in os.listdir(target.parent) if n.startswith(".lidarcal-packages")]
     assert "Processing " in "\n".join(data["log"]["info"])  # pip took the local files
+    # with its wheel in the folder the optional package comes too (and stays for the tests below:
+    # the plugin's calibration then builds the TINs as the command line does)
+    subprocess.run([QGIS_PYTHON, "-m", "pip", "download", "-q", "--no-deps", "--only-binary=:all:", "-d",
+                    str(wheels)] + list(deps.OPTIONAL_PINS), check=True, env=qp.env, timeout=300)
+    res, proc, data = qp.run("install_dependencies", FORCE="true", WHEELS=wheels,
+                             env={"PIP_NO_INDEX": "1", "PIP_CACHE_DIR": str(qp.root / "nocache")})
+    assert res["INSTALLED"] == ",".join(deps.PINS + deps.OPTIONAL_PINS)
+    assert {n for n in os.listdir(target) if n.endswith(".dist-info")} == {
+        "laspy-2.5.4.dist-info", "lazrs-0.6.2.dist-info", "pythoncdt-2.0.2.dist-info"}
 
 
 def test_qgis_numpy_scipy_gdal_still_import_after_the_install(qp):

@@ -65,4 +65,4 @@ class InstallDependencies(LidarcalAlgorithm):
         versions = "numpy %s, scipy %s, GDAL %s, pyproj %s, laspy %s" % (
             v.get("numpy"), v.get("scipy"), v.get("gdal"), v.get("pyproj"), v.get("laspy"))
         feedback.pushInfo(tr("installed with %s; %s import") % (res["python"], versions))
-        return {"TARGET": res["target"], "INSTALLED": ",".join(deps.PINS), "VERSIONS": versions}
+        return {"TARGET": res["target"], "INSTALLED": ",".join(res["pins"]), "VERSIONS": versions}
