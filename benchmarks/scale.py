@@ -3,7 +3,7 @@ and calibrate, whole-file (today's path) and streamed (docs/scale.md).
 
 Usage:
   python benchmarks/scale.py [--sizes 1,4,16] [--ops read,readwrite,apply,...] [--chunk 500000]
-                             [--whole-max 4] [--dir DIR] [--keep] [--json FILE]
+                             [--whole-max 4] [--rounds N] [--dir DIR] [--keep] [--json FILE]
 
 For each size (millions of points) a synthetic LAZ strip pair is written (two opposite flight
 lines over a smooth terrain, 200 kHz, point format 6, EPSG:32611; the trajectory as text):
@@ -365,6 +365,56 @@ def _in_child(func, *args) -> None:
         raise SystemExit(f"{func.__name__}{args} failed (exit {p.exitcode})")
 
 
+def _round(ops, size, n, folder, out, args, cpu0, results) -> dict:
+    """One run of every operation (printed as it ends); returns ``{op: (x baseline, CPU x rw)}``."""
+    base, cpu, ratios = {}, {}, {}
+    for op in ops:
+        if (op.endswith("_whole") or op == "calibrate") and size > args.whole_max:
+            print(f"{size:5g} {op:16s} skipped (--whole-max {args.whole_max:g})")
+            continue
+        sec, mb, err = measure(op, folder, out, args.chunk)
+        if err:
+            print(f"{size:5g} {op:16s} failed: {err}")
+            continue
+        base[op] = sec
+        cpu[op] = max(measure.cpu - cpu0, 1e-9)
+        crw = cpu.get("readwrite")
+        rw = base.get("readwrite")
+        rd = base.get({"calibrate": "read2", "calibrate6": "read6", "calibrate6_dask": "read6"}.get(op, "read"))
+        ratios[op] = ((sec / rd) if op.startswith("calibrate") and rd else (sec / rw) if rw else None,
+                      (cpu[op] / crw) if crw else None)
+        print(f"{size:5g} {op:16s} {sec:8.2f} {mb:8.0f} "
+              f"{(sec / rw) if rw else float('nan'):11.2f} {(sec / rd) if rd else float('nan'):7.2f} "
+              f"{mb * 2**20 / n:6.0f} {cpu[op]:7.2f} {(cpu[op] / crw) if crw else float('nan'):8.2f}"
+              f" load {measure.load:4.1f}"
+              + (f" tree PSS {measure.tree_mb:.0f} MB" if measure.tree_mb else ""), flush=True)
+        extra = {k: v for k, v in getattr(measure, "info", {}).items() if k != "seconds"}
+        if extra:
+            print(f"{'':5s} {'':16s} {json.dumps(extra)}", flush=True)
+        results.append({"mpoints": size, "op": op, "seconds": sec, "peak_mb": mb,
+                        "x_readwrite": sec / rw if rw else None, "x_read": sec / rd if rd else None,
+                        "cpu_s": cpu[op], "cpu_x_readwrite": cpu[op] / crw if crw else None,
+                        "load": measure.load, "tree_pss_mb": measure.tree_mb, **extra})
+    return ratios
+
+
+def _medians(size, ops, rounds) -> None:
+    """The median and range over the rounds of each operation's ratio to its baseline (readwrite;
+    read6 or read2 for the calibrations) and of its CPU ratio to readwrite."""
+    print(f"{size:5g} median of {len(rounds)} rounds (min to max): x baseline (readwrite; read6/read2 for "
+          "calibrations), CPU x readwrite")
+    for op in ops:
+        got = [r[op] for r in rounds if op in r]
+        wall = [w for w, _ in got if w is not None]
+        cpux = [c for _, c in got if c is not None]
+        if not wall or op in ("readwrite", "read", "read6", "read2", "noop"):
+            continue
+        line = f"{size:5g} {op:16s} x {np.median(wall):5.2f} ({min(wall):.2f} to {max(wall):.2f})"
+        if cpux and not op.startswith("calibrate"):
+            line += f"   CPU x {np.median(cpux):5.2f} ({min(cpux):.2f} to {max(cpux):.2f})"
+        print(line, flush=True)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sizes", default="1,4,16", help="millions of points, comma-separated (default 1,4,16)")
@@ -381,6 +431,9 @@ def main(argv=None) -> int:
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--out", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--json", default=None, help="also write the results as JSON here")
+    ap.add_argument("--rounds", type=int, default=1,
+                    help="run the operations this many times, in turn (each round's ratios use that round's "
+                         "baseline), and print the median ratio of the rounds: the host's load drifts")
     args = ap.parse_args(argv)
 
     if args.child:
@@ -414,38 +467,16 @@ def main(argv=None) -> int:
         if any(o in ("read6", "calibrate6", "calibrate6_dask") for o in ops):
             _in_child(make_mission6, root)
         make_calibration(folder / "calibration.json")
-        base = {}
-        cpu = {}
         with tempfile.TemporaryDirectory(dir=root) as out:
             measure("noop", folder, Path(out), args.chunk)
             cpu0 = measure.cpu
-            for op in ops:
-                if (op.endswith("_whole") or op == "calibrate") and size > args.whole_max:
-                    print(f"{size:5g} {op:16s} skipped (--whole-max {args.whole_max:g})")
-                    continue
-                sec, mb, err = measure(op, folder, Path(out), args.chunk)
-                if err:
-                    print(f"{size:5g} {op:16s} failed: {err}")
-                    continue
-                base[op] = sec
-                cpu[op] = max(measure.cpu - cpu0, 1e-9)
-                crw = cpu.get("readwrite")
-                rw = base.get("readwrite")
-                rd = base.get({"calibrate": "read2", "calibrate6": "read6",
-                               "calibrate6_dask": "read6"}.get(op, "read"))
-                print(f"{size:5g} {op:16s} {sec:8.2f} {mb:8.0f} "
-                      f"{(sec / rw) if rw else float('nan'):11.2f} {(sec / rd) if rd else float('nan'):7.2f} "
-                      f"{mb * 2**20 / n:6.0f} {cpu[op]:7.2f} {(cpu[op] / crw) if crw else float('nan'):8.2f}"
-                      f" load {measure.load:4.1f}"
-                      + (f" tree PSS {measure.tree_mb:.0f} MB" if measure.tree_mb else ""), flush=True)
-                extra = {k: v for k, v in getattr(measure, "info", {}).items() if k != "seconds"}
-                if extra:
-                    print(f"{'':5s} {'':16s} {json.dumps(extra)}", flush=True)
-                results.append({"mpoints": size, "op": op, "seconds": sec, "peak_mb": mb,
-                                "x_readwrite": sec / rw if rw else None, "x_read": sec / rd if rd else None,
-                                "cpu_s": cpu[op], "cpu_x_readwrite": cpu[op] / crw if crw else None,
-                                "load": measure.load, "tree_pss_mb": measure.tree_mb,
-                                **{k: v for k, v in getattr(measure, "info", {}).items() if k != "seconds"}})
+            rounds = []
+            for r in range(max(1, args.rounds)):
+                if args.rounds > 1:
+                    print(f"{'':5s} round {r + 1} of {args.rounds}", flush=True)
+                rounds.append(_round(ops, size, n, folder, Path(out), args, cpu0, results))
+        if args.rounds > 1:
+            _medians(size, ops, rounds)
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=2) + "\n")
     if not args.dir and not args.keep:
