@@ -113,8 +113,8 @@ class ShiftedTIN:
     Decisions:
 
     - The triangulation runs on ``xy - shift`` (``shift`` the floor of the mean). At map
-      coordinates (5e6 m) the lifted points of qhull lose precision and it silently leaves about a quarter
-      of the points out of the triangulation ("coplanar"), and it is twice as slow; the
+      coordinates (5e6 m) the lifted points of qhull lose precision and it silently leaves about
+      a quarter of the points out of the triangulation ("coplanar"), and it is twice as slow; the
       subtraction of the nearby whole-metre ``shift`` is exact in floating point for map
       coordinates (Sterbenz), so the TIN is the Delaunay triangulation of all the points.
     - No scipy Delaunay object is kept: its hyperplane ``equations`` and barycentric

@@ -86,7 +86,8 @@ def add_packages_dir(folder=None):
     """Put the installer's folder first on ``sys.path`` (once); returns it, or None if absent.
 
     Called when the plugin loads, before anything imports laspy. It holds laspy and lazrs (and
-    pythoncdt) only (``--no-deps``), so nothing QGIS ships (numpy, scipy, GDAL, pyproj) can be shadowed.
+    pythoncdt) only (``--no-deps``), so nothing QGIS ships (numpy, scipy, GDAL, pyproj) can be
+    shadowed.
     """
     folder = folder or packages_dir()
     if not os.path.isdir(folder):
