@@ -13,8 +13,10 @@ output byte for byte (``tests/test_scale.py``). Whole-file steps stay on the who
 path: NGA pre-computed covariance sets (they group all the points' covariances).
 
 Decision: the next chunk is read on a thread while the current one is computed and the
-previous one compressed (laspy/lazrs and numpy release the GIL), a bounded pipeline of
-three chunks; ``pipeline=False`` runs it sequentially.
+previous one compressed, a bounded pipeline of three chunks; ``pipeline=False`` runs it
+sequentially. numpy releases the interpreter lock in its loops, but lazrs (0.8) holds it while
+it codes with its own threads (docs/scale.md, section 1), so the overlap comes mostly from
+lazrs's parallel coding, not from the threads.
 """
 from __future__ import annotations
 

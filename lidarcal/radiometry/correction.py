@@ -52,7 +52,7 @@ class IntensityResult:
     corrected: np.ndarray            # float32 corrected intensity
     intensity_u16: np.ndarray        # uint16 rescaled corrected intensity
     range: np.ndarray                # m, sensor to point
-    incidence: np.ndarray            # rad, NaN where no normal
+    cos_incidence: np.ndarray        # cos of the incidence angle (<= 1), NaN where no normal
     flags: np.ndarray                # uint8 bit set: 1 no normal, 2 clipped incidence
     n_clipped: int
     n_no_normal: int
@@ -62,6 +62,14 @@ class IntensityResult:
     u16_scale: float = 1.0
     normal_cell: float = float("nan")
     options: dict = field(default_factory=dict)
+
+    @property
+    def incidence(self) -> np.ndarray:
+        """Incidence angle (rad), NaN where no normal; computed when first asked for (only the
+        diagnostic dimensions and the evaluation use it: arccos was a fifth of the correction)."""
+        if getattr(self, "_incidence", None) is None:
+            self._incidence = np.arccos(self.cos_incidence)
+        return self._incidence
 
     @property
     def slope(self) -> np.ndarray:
@@ -101,6 +109,24 @@ def _as_points(xyz, gps_time, intensity):
 
 
 _BLOCK = 65_536    # points a block of the point-wise arithmetic (lidarcal.arrays.blocks)
+
+
+def to_u16(corrected: np.ndarray, scale: float) -> np.ndarray:
+    """``clip(rint(corrected * scale), 0, 65535)`` as uint16 (the corrected Intensity, Habib
+    Eq. 36 rescaled to LAS), in cache-sized blocks: the numbers of the whole-array expression
+    (the products in float64; ``corrected`` holds no NaN: every factor is finite)."""
+    out = np.empty(corrected.shape[0], np.uint16)
+    buf = np.empty(min(corrected.shape[0], _BLOCK))
+    for a, b in blocks(corrected.shape[0], _BLOCK):
+        v = buf[:b - a]
+        v[:] = corrected[a:b]
+        if scale != 1.0:
+            v *= scale
+        np.rint(v, out=v)
+        np.maximum(v, 0.0, out=v)
+        np.minimum(v, 65535.0, out=v)
+        out[a:b] = v
+    return out
 
 
 def correct_intensity(xyz, gps_time, intensity, trajectory, *, visibility_km: float = 23.0,
@@ -168,16 +194,16 @@ def correct_intensity(xyz, gps_time, intensity, trajectory, *, visibility_km: fl
             raise InputError("pulse repetition frequency must be positive (Hz)")
         ref = float(np.median(prf_arr)) if prf_reference is None else float(prf_reference)
     cos_min = math.cos(math.radians(max_incidence_deg))
-    incidence = np.empty(n)
+    cos_inc = np.empty(n)
     corrected = np.empty(n, np.float32)
     has_normal = np.empty(n, bool)
     clipped = np.empty(n, bool)
     for a, b in blocks(n, _BLOCK):
-        cos_t = np.abs(np.einsum("ij,ij->i", vec[a:b], normals[a:b]))       # NaN where no normal
+        cos_t = cos_inc[a:b]
+        np.abs(np.einsum("ij,ij->i", vec[a:b], normals[a:b]), out=cos_t)    # NaN where no normal
         cos_t /= rng[a:b]
         np.isfinite(cos_t, out=has_normal[a:b])
-        np.minimum(cos_t, 1.0, out=cos_t)
-        np.arccos(cos_t, out=incidence[a:b])                                  # NaN stays NaN
+        np.minimum(cos_t, 1.0, out=cos_t)                                    # NaN stays NaN
         np.logical_and(has_normal[a:b], cos_t < cos_min, out=clipped[a:b])
         cos_used = np.where(has_normal[a:b], np.maximum(cos_t, cos_min), 1.0)
         ratio = rng[a:b] / reference_range
@@ -193,11 +219,11 @@ def correct_intensity(xyz, gps_time, intensity, trajectory, *, visibility_km: fl
     if u16_scale is None:
         top = float(np.quantile(corrected, 0.9999)) if n else 0.0
         u16_scale = 1.0 if top <= 65535 else 65535.0 / top
-    u16 = np.clip(np.rint(corrected.astype(float) * u16_scale), 0, 65535).astype(np.uint16)
+    u16 = to_u16(corrected, u16_scale)
 
-    flags = np.zeros(n, np.uint8)
-    flags[~has_normal] |= FLAG_NO_NORMAL
-    flags[clipped] |= FLAG_CLIPPED
+    # the flag bits without a fancy-indexed pass each (the same bytes)
+    flags = np.logical_not(has_normal).view(np.uint8) * np.uint8(FLAG_NO_NORMAL)
+    flags |= clipped.view(np.uint8) * np.uint8(FLAG_CLIPPED)
     n_clipped = int(clipped.sum())
     n_no = int((~has_normal).sum())
     if n_clipped:
@@ -206,7 +232,7 @@ def correct_intensity(xyz, gps_time, intensity, trajectory, *, visibility_km: fl
         log.info("intensity: %d of %d points had no surface normal (range-only correction)", n_no, n)
     tick(progress, 1.0, "intensity corrected")
     return IntensityResult(
-        corrected=corrected, intensity_u16=u16, range=rng, incidence=incidence, flags=flags,
+        corrected=corrected, intensity_u16=u16, range=rng, cos_incidence=cos_inc, flags=flags,
         n_clipped=n_clipped, n_no_normal=n_no, normals=normals, reference_range=float(reference_range),
         extinction=extinction, u16_scale=float(u16_scale), normal_cell=cell,
         options={"range_exponent": float(range_exponent), "max_incidence_deg": float(max_incidence_deg),

@@ -351,8 +351,9 @@ def _whole_file(in_path, out_path, trajectory, diagnostics, options):
 
 class _Pipeline:
     """Read the next chunk and compress the previous one on two threads while the current one
-    is computed (laspy/lazrs and numpy release the GIL), as :func:`lidarcal.streaming.map_file`
-    does; the records are written in file order, one at a time. ``enabled=False``: in line."""
+    is computed, as :func:`lidarcal.streaming.map_file` does (lazrs holds the interpreter lock
+    while it codes: docs/scale.md, section 1); the records are written in file order, one at a
+    time. ``enabled=False``: in line."""
 
     def __init__(self, writer, enabled: bool = True):
         self.writer, self.enabled, self.n = writer, enabled, 0

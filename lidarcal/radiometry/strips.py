@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
-from .correction import IntensityResult, correct_intensity
+from .correction import IntensityResult, correct_intensity, to_u16
 
 EXTRA_DIMS = ("intensity_corrected", "intensity_original", "incidence_angle", "range_m", "radiometric_flags")
 
@@ -80,10 +80,10 @@ def correct_by_source(strip, trajectory, progress=None, cancel=None, **options) 
         normals[idx] = r.normals
     scale = min(r.u16_scale for _, r in parts)
     corrected = gather("corrected", np.float32)
-    u16 = np.clip(np.rint(corrected.astype(float) * scale), 0, 65535).astype(np.uint16)
+    u16 = to_u16(corrected, scale)
     return IntensityResult(
         corrected=corrected, intensity_u16=u16, range=gather("range", float),
-        incidence=gather("incidence", float, np.nan), flags=gather("flags", np.uint8),
+        cos_incidence=gather("cos_incidence", float, np.nan), flags=gather("flags", np.uint8),
         n_clipped=sum(r.n_clipped for _, r in parts), n_no_normal=sum(r.n_no_normal for _, r in parts),
         normals=normals, reference_range=first.reference_range, extinction=first.extinction,
         u16_scale=scale, normal_cell=float(np.mean([r.normal_cell for _, r in parts])),

@@ -68,8 +68,9 @@ def simulate(preset: str = "small", out_dir=None, seed: int = 1, biases=None, ov
     origin = project_origin(settings)
     out.mkdir(parents=True, exist_ok=True)
     crs = pyproj.CRS.from_user_input(settings["crs"])
-    # each strip's LAZ is written in a worker thread while the next strip is simulated
-    # (LAZ compression and large numpy operations release the GIL)
+    # each strip's LAZ is written in a worker thread while the next strip is simulated (the
+    # large numpy operations release the interpreter lock; lazrs holds it, but codes on its
+    # own threads: docs/scale.md, section 1)
     pool = ThreadPoolExecutor(max_workers=1)
     futures = []
 
