@@ -120,6 +120,33 @@ def test_grazing_points_are_clipped_and_isolated_points_flagged():
     assert r2.corrected[-1] == pytest.approx(expect, rel=1e-5)
 
 
+def test_u16_rescale_and_flags_are_the_whole_array_expressions():
+    """``to_u16`` in blocks gives ``clip(rint(c * scale), 0, 65535)`` bit for bit (ties to even,
+    negatives, values above 65535, a NaN, several blocks); the flags and the incidence angle of
+    a correction are the fancy-indexed bits and the arccos of its cosine."""
+    from lidarcal.radiometry.correction import FLAG_NO_NORMAL, to_u16
+
+    rng = np.random.default_rng(4)
+    c = np.concatenate([rng.uniform(-50, 70000, 200_000), np.arange(-3, 9) + 0.5, [np.nan, 65535.4, 65535.6]])
+    c = c.astype(np.float32)
+    for scale in (1.0, 0.93, 65535.0 / 70000.0):
+        with np.errstate(invalid="ignore"):          # the NaN's cast, the same in both
+            want = np.clip(np.rint(c.astype(float) * scale), 0, 65535).astype(np.uint16)
+            got = to_u16(c, scale)
+        assert np.array_equal(got, want), scale
+    s = _scene(5000, noise=0.0)
+    nrm = s["normals"].copy()
+    nrm[::7] = np.nan                         # no normal
+    nrm[3::11] = [1.0, 0.0, 0.0]              # grazing: clipped
+    r = correct_intensity(s["xyz"], s["t"], s["inten"], s["traj"], normals=nrm, max_incidence_deg=75.0)
+    has = np.isfinite(r.cos_incidence)
+    flags = np.zeros(r.flags.size, np.uint8)
+    flags[~has] |= FLAG_NO_NORMAL
+    flags[has & (r.cos_incidence < math.cos(math.radians(75.0)))] |= FLAG_CLIPPED
+    assert (~has).sum() > 0 and (flags & FLAG_CLIPPED).any() and np.array_equal(r.flags, flags)
+    assert np.array_equal(r.incidence, np.arccos(r.cos_incidence), equal_nan=True)
+
+
 def test_closed_form_eigenvector_matches_eigh():
     rng = np.random.default_rng(0)
     A = rng.normal(size=(2000, 3, 3))
