@@ -38,6 +38,17 @@ PINS = ("laspy==2.5.4", "lazrs==0.6.2")
 #: the plugin's calibration equals the command line's). Without it qhull runs; its failure to
 #: install is reported in the log and is not an error.
 OPTIONAL_PINS = ("pythoncdt==2.0.2",)
+#: import names of :data:`OPTIONAL_PINS`
+OPTIONAL = ("pythoncdt",)
+
+
+def optional_missing():
+    """The optional packages that are absent and that this Python could install (pythoncdt has
+    wheels for CPython >= 3.10 only: on an older Python nothing is reported, so the installer is
+    not offered again and again for a package it cannot get)."""
+    if sys.version_info < (3, 10):
+        return []
+    return missing(OPTIONAL)
 #: import names the installer provides
 INSTALLABLE = ("laspy", "lazrs")
 #: never installed, upgraded or shadowed by the plugin (they come with QGIS)

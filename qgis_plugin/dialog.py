@@ -371,13 +371,15 @@ class WorkflowDialog(QDialog):
         deps.add_packages_dir()
         names = deps.missing(deps.NEEDS["core"])
         ours = [n for n in names if n in deps.INSTALLABLE]
+        optional = deps.optional_missing()
         if not names:
-            self.deps_status.setText("all found")
+            self.deps_status.setText("all found" + ("; optional %s missing (the calibration's faster "
+                                                    "triangulation)" % ", ".join(optional) if optional else ""))
         else:
             self.deps_status.setText("missing: %s" % ", ".join(names))
-        self.deps_status.setToolTip("the engine needs laspy, lazrs, numpy, scipy and pyproj%s" % (
-            "" if not names else "; missing: %s" % ", ".join(names)))
-        self.install_btn.setEnabled(bool(ours))
+        self.deps_status.setToolTip("the engine needs laspy, lazrs, numpy, scipy and pyproj, and uses pythoncdt "
+                                    "when it is installed%s" % ("" if not names else "; missing: %s" % ", ".join(names)))
+        self.install_btn.setEnabled(bool(ours or optional))
         return names
 
     def run_install(self):

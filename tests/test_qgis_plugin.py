@@ -771,6 +771,25 @@ def workflow(plugin, small_mission, tmp_path_factory):
     dlg.close()
 
 
+def test_dialog_offers_the_optional_triangulation_where_it_can_be_installed(plugin, monkeypatch):
+    """laspy and lazrs found, pythoncdt not: the status says so and the button is enabled (the
+    installer adds it); on a Python without pythoncdt wheels (< 3.10) it is not offered."""
+    from qgis_plugin import deps
+    from qgis_plugin.dialog import WorkflowDialog
+    real = deps.missing
+    monkeypatch.setattr(deps, "missing", lambda names: [n for n in names if n == "pythoncdt"] or real(names))
+    dlg = WorkflowDialog(None)
+    try:
+        assert dlg.refresh_deps() == []
+        assert "optional pythoncdt missing" in dlg.deps_status.text() and dlg.install_btn.isEnabled()
+        monkeypatch.setattr(deps.sys, "version_info", (3, 9, 18))
+        assert deps.optional_missing() == []
+        dlg.refresh_deps()
+        assert dlg.deps_status.text() == "all found" and not dlg.install_btn.isEnabled()
+    finally:
+        dlg.close()
+
+
 def test_dialog_install_button_runs_the_installer_algorithm(plugin, monkeypatch, tmp_path):
     """The Data page shows what is missing; the button runs lidarcal:install_dependencies as a task
     (progress bar, Cancel, log), which calls deps.install with the profile folder; a failure is one

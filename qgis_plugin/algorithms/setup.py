@@ -23,8 +23,11 @@ class InstallDependencies(LidarcalAlgorithm):
             "numpy 1.21 to 2.x (%s) - into this QGIS profile's python/%s folder, with the pip of the "
             "Python that QGIS runs (pip install --no-deps --target). numpy, scipy, GDAL and pyproj "
             "are never installed or upgraded: they belong to QGIS. Needs internet access to PyPI, or "
-            "a folder of the two downloaded wheels. Restart QGIS if a lidarcal algorithm had "
-            "already failed on the missing packages." % (", ".join(deps.PINS), deps.PACKAGES_FOLDER))
+            "a folder of the two downloaded wheels. Where this system has a wheel of it, the optional "
+            "pythoncdt (%s: a faster triangulation for the calibration) is installed too; without "
+            "it the calibration uses scipy's. Restart QGIS if a lidarcal algorithm had "
+            "already failed on the missing packages." % (", ".join(deps.PINS), deps.PACKAGES_FOLDER,
+                                                        ", ".join(deps.OPTIONAL_PINS)))
 
     def initAlgorithm(self, config=None):
         p = QgsProcessingParameterBoolean("FORCE", tr("Reinstall even if laspy and lazrs are found"),
@@ -41,8 +44,8 @@ class InstallDependencies(LidarcalAlgorithm):
     def compute(self, parameters, context, feedback):
         target = deps.packages_dir()
         deps.add_packages_dir()
-        have = deps.missing(deps.INSTALLABLE)
-        if not have and not self.parameterAsBool(parameters, "FORCE", context):
+        absent = deps.missing(deps.INSTALLABLE) + deps.optional_missing()
+        if not absent and not self.parameterAsBool(parameters, "FORCE", context):
             import laspy
             feedback.pushInfo(tr("laspy %s and lazrs are already installed (%s); nothing to do") % (
                 laspy.__version__, laspy.__file__))
