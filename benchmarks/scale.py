@@ -365,8 +365,9 @@ def _in_child(func, *args) -> None:
         raise SystemExit(f"{func.__name__}{args} failed (exit {p.exitcode})")
 
 
-def _round(ops, size, n, folder, out, args, cpu0, results) -> dict:
-    """One run of every operation (printed as it ends); returns ``{op: (x baseline, CPU x rw)}``."""
+def _round(ops, size, n, folder, out, args, cpu0, results, round_no=1) -> dict:
+    """One run of every operation (printed as it ends, appended to ``results`` with its round
+    number); returns ``{op: (x baseline, CPU x rw)}``."""
     base, cpu, ratios = {}, {}, {}
     for op in ops:
         if (op.endswith("_whole") or op == "calibrate") and size > args.whole_max:
@@ -391,7 +392,7 @@ def _round(ops, size, n, folder, out, args, cpu0, results) -> dict:
         extra = {k: v for k, v in getattr(measure, "info", {}).items() if k != "seconds"}
         if extra:
             print(f"{'':5s} {'':16s} {json.dumps(extra)}", flush=True)
-        results.append({"mpoints": size, "op": op, "seconds": sec, "peak_mb": mb,
+        results.append({"mpoints": size, "op": op, "round": round_no, "seconds": sec, "peak_mb": mb,
                         "x_readwrite": sec / rw if rw else None, "x_read": sec / rd if rd else None,
                         "cpu_s": cpu[op], "cpu_x_readwrite": cpu[op] / crw if crw else None,
                         "load": measure.load, "tree_pss_mb": measure.tree_mb, **extra})
@@ -474,7 +475,7 @@ def main(argv=None) -> int:
             for r in range(max(1, args.rounds)):
                 if args.rounds > 1:
                     print(f"{'':5s} round {r + 1} of {args.rounds}", flush=True)
-                rounds.append(_round(ops, size, n, folder, Path(out), args, cpu0, results))
+                rounds.append(_round(ops, size, n, folder, Path(out), args, cpu0, results, r + 1))
         if args.rounds > 1:
             _medians(size, ops, rounds)
     if args.json:
