@@ -299,7 +299,8 @@ def _lerp_rows(values, steps, i, w):
     differences ``values[1:] - values[:-1]`` (the same numbers; gathers by ``np.take``)."""
     out = np.take(values, i, axis=0)
     d = np.take(steps, i, axis=0)
-    d *= w[:, None]
+    for j in range(d.shape[1]):       # column by column (a broadcast of w[:, None] runs row by row)
+        np.multiply(d[:, j], w, out=d[:, j])
     out += d
     return out
 

@@ -178,7 +178,9 @@ def smallest_eigenvector(a00, a01, a02, a11, a12, a22):
                           np.maximum(bn, n12))
         inv = 1.0 / np.sqrt(bn)
         v = np.stack([bx * inv, by * inv, bz * inv], axis=1)
-    v *= np.where(v[:, 2] < 0, -1.0, 1.0)[:, None]
+    sign = np.where(v[:, 2] < 0, -1.0, 1.0)
+    for j in range(3):        # column by column (a broadcast of sign[:, None] runs row by row)
+        np.multiply(v[:, j], sign, out=v[:, j])
     return v, (lam1, lam2, lam3)
 
 
@@ -224,6 +226,8 @@ def _cell_planes(S, min_points, max_rms):
     normal, lam = smallest_eigenvector(*cov)
     collinear = ~(lam[1] > 1e-6 * np.maximum(lam[0], 1e-300))
     rough = ~(np.sqrt(np.maximum(lam[2], 0.0)) <= max_rms)
-    bad = ~ok | collinear | rough | ~np.all(np.isfinite(normal), axis=1)
+    bad = ~ok | collinear | rough
+    for j in range(3):
+        bad |= ~np.isfinite(normal[:, j])
     normal[bad] = np.nan
     return normal, normal[:, 0] * mx + normal[:, 1] * my + normal[:, 2] * mz

@@ -35,11 +35,13 @@ from typing import Dict, Optional
 
 import numpy as np
 
-from ..arrays import col_max, col_min
+from ..arrays import col_min
 from ..errors import InputError
 from ..io.chunked import DEFAULT_CHUNK, ChunkWriter, OffsetOverflow, open_chunks
 from ..progress import check, tick
 from . import normals as _normals
+from .locality import NO_CELLS, ChunkCells, check_locality, chunk_cells, near
+from .locality import NotLocal as _NotLocal
 from .normals import block_sums, cell_moments, centred, normal_frame, normals_from_moments
 from .strips import EXTRA_DIMS, output_dims
 
@@ -52,8 +54,6 @@ _Q = 0.9999                # the percentile of correct_intensity's u16 scale
 _HELD = 3                  # more than this many heads of points held waiting for frames: not local
 
 
-class _NotLocal(Exception):
-    """The points are not local enough in file order for the chunk halo (module docstring)."""
 
 
 @dataclass
@@ -117,27 +117,17 @@ def _parts(c):
     return out
 
 
-def _cells(xy, line):
-    ij = np.floor((xy - line.lo) / line.cell).astype(np.int64) + 1
-    return ij
-
-
-def _window_normals(xyz, line, first, count, min_points=5, max_rms=0.15, max_offset=0.25, ij=None):
-    """Normals of ``xyz[first:first+count]`` from the cell moments of all of ``xyz`` (the
-    halo), as :func:`lidarcal.radiometry.normals.grid_normals` computes them (same sums,
-    same order)."""
-    if ij is None:
-        ij = _cells(xyz[:, :2], line)
-    own = ij[first:first + count]
-    lo = col_min(own) - 1
-    hi = col_max(own) + 1
+def _window_normals(halo, line, min_points=5, max_rms=0.15, max_offset=0.25):
+    """Normals of the chunk's own points in ``halo`` (:func:`_halo`: the chunk's points and its
+    neighbours', in file order, with their cells) from the cell moments of all of them, as :func:`lidarcal.radiometry.normals.grid_normals` computes them (same sums, same
+    order)."""
+    lo, hi = halo.own.lo - 1, halo.own.hi + 1
     wl, hl = int(hi[0] - lo[0]) + 1, int(hi[1] - lo[1]) + 1
-    if _DENSE_CELLS > 0 and wl * hl <= max(_DENSE_CELLS, count):
-        S, inverse, p, first = _dense_block_sums(xyz, ij, first, count, line, lo, hi, wl, hl)
+    if _DENSE_CELLS > 0 and wl * hl <= max(_DENSE_CELLS, halo.count):
+        S, inverse, p = _dense_block_sums(halo, line, lo, wl, hl)
     else:
-        S, inverse, p, first = _sparse_block_sums(xyz, ij, first, count, line)
-    own = tuple(c[first:first + count] for c in p)
-    return normals_from_moments(S, own, inverse[first:first + count], min_points, max_rms, max_offset)
+        S, inverse, p = _sparse_block_sums(halo, line)
+    return normals_from_moments(S, p, inverse, min_points, max_rms, max_offset)
 
 
 # a dense local grid over the chunk's bounding box up to this many cells (or one a point;
@@ -145,85 +135,87 @@ def _window_normals(xyz, line, first, count, min_points=5, max_rms=0.15, max_off
 _DENSE_CELLS = 250_000
 
 
-def _dense_block_sums(xyz, ij, first, count, line, lo, hi, wl, hl):
+def _dense_block_sums(halo, line, lo, wl, hl):
     """Block sums (10, K) of the K occupied cells of the chunk's bounding box (plus one cell),
-    on a dense local grid: the moments per cell by ``np.bincount`` over the window's points
-    in the box (file order), the 3 x 3 block as ``grid_normals`` adds them
-    (:func:`lidarcal.radiometry.normals.block_sums`)."""
-    inside = _in_box(ij, lo, hi, first, count)
-    keep = None if inside.all() else np.flatnonzero(inside)      # _halo cut the neighbours already
-    if keep is not None:
-        first = int(np.count_nonzero(inside[:first]))
-        xyz = np.take(xyz, keep, axis=0)
-        ij = np.take(ij, keep, axis=0)
-    local = ij[:, 1] - lo[1]
-    local *= wl
-    local += ij[:, 0]
-    local -= lo[0]
+    on a dense local grid: the moments per cell by ``np.bincount`` over the halo's points (file
+    order), the 3 x 3 block as ``grid_normals`` adds them
+    (:func:`lidarcal.radiometry.normals.block_sums`). The local cells and the centred
+    coordinates are written part by part into one array each (no stack of the parts). Returns
+    ``(S, the own points' columns of S, the own points' centred coordinates)``."""
+    n = sum(xyz.shape[0] for xyz, _ in halo.parts)
+    local = np.empty(n, np.int64)
+    p = tuple(np.empty(n) for _ in range(3))
+    a = 0
+    for xyz, ij in halo.parts:
+        b = a + xyz.shape[0]
+        seg = local[a:b]
+        np.subtract(ij[:, 1], lo[1], out=seg)
+        seg *= wl
+        seg += ij[:, 0]
+        seg -= lo[0]
+        for j in range(3):
+            np.subtract(xyz[:, j], line.c0[j], out=p[j][a:b])
+        a = b
     size = wl * hl
-    p = centred(xyz, line.c0)
     M = cell_moments(local, p, size)
     B = block_sums(M, wl)
     cells = np.flatnonzero(M[0] > 0)
     lut = np.full(size, -1, dtype=np.int64)
     lut[cells] = np.arange(cells.size)
-    return B.take(cells, axis=1), np.take(lut, local), p, first
+    own = slice(halo.first, halo.first + halo.count)
+    return B.take(cells, axis=1), np.take(lut, local[own]), tuple(c[own] for c in p)
 
 
-def _in_box(ij, lo, hi, first, count):
-    """``np.all((ij >= lo) & (ij <= hi), axis=1)`` column by column; the chunk's own points
-    ``first:first + count`` are inside by construction (the box is their cells plus one)."""
-    inside = np.empty(ij.shape[0], bool)
-    inside[first:first + count] = True
-    for a, b in ((0, first), (first + count, ij.shape[0])):
-        if b > a:
-            part = ij[a:b]
-            m = inside[a:b]
-            np.greater_equal(part[:, 0], lo[0], out=m)
-            m &= part[:, 0] <= hi[0]
-            m &= part[:, 1] >= lo[1]
-            m &= part[:, 1] <= hi[1]
-    return inside
+@dataclass
+class _Halo:
+    """The points of one flight line that enter the normals of one chunk: ``parts`` (xyz, cells)
+    in file order, the chunk's own points being part ``index``, from point ``first`` of the
+    stack, ``count`` of them; ``own`` their :class:`~.locality.ChunkCells`."""
+
+    parts: list
+    index: int
+    first: int
+    count: int
+    own: ChunkCells
 
 
-def _halo(window, c, k, cells, parts):
+def _halo(window, c, k, cells, parts) -> _Halo:
     """The points of flight line ``k`` of the chunks ``window`` (in file order) that can enter
     the normals of chunk ``c``: all of ``c`` and those of its neighbours within the bounding box
-    of its cells plus one cell (both block-sum paths use no others), with their cells. Returns
-    ``(xyz, index of c's first point, cells)``; the neighbours are cut to the box before they
-    are stacked (a stack of three whole chunks cost more than the sums)."""
+    of its cells plus one cell (both block-sum paths use no others), with their cells; the
+    neighbours' are found among their blocks whose boxes meet it (:func:`.locality.near`)."""
     own = cells[(id(c), k)]
-    lo = col_min(own) - 1
-    hi = col_max(own) + 1
-    xyzs, ijs, before = [], [], 0
+    lo, hi = own.lo - 1, own.hi + 1
+    out, index, first = [], 0, 0
     for x in window:
         if k not in parts[id(x)]:
             continue
         xyz = parts[id(x)][k][1]
-        ij = cells[(id(x), k)]
         if x is c:
-            before = sum(a.shape[0] for a in xyzs)
-        else:
-            keep = np.flatnonzero(_in_box(ij, lo, hi, 0, 0))
-            xyz, ij = np.take(xyz, keep, axis=0), np.take(ij, keep, axis=0)
-        xyzs.append(xyz)
-        ijs.append(ij)
-    if len(xyzs) == 1:
-        return xyzs[0], 0, ijs[0]
-    return np.concatenate(xyzs), before, np.concatenate(ijs)
+            index, first = len(out), sum(a.shape[0] for a, _ in out)
+            out.append((xyz, own.ij))
+            continue
+        cx = cells[(id(x), k)]
+        keep = near(cx, lo, hi)
+        if keep.size:
+            out.append((np.take(xyz, keep, axis=0), np.take(cx.ij, keep, axis=0)))
+    return _Halo(out, index, first, own.ij.shape[0], own)
 
 
-def _sparse_block_sums(xyz, ij, first, count, line):
+def _sparse_block_sums(halo, line):
     """:func:`_dense_block_sums` for a chunk spread over a large area: the cells within one
     cell of the chunk's cells, found by sorting (row-major on a local grid one cell wider than
     the halo's cells on each side, so the sort is that of the whole-file grid)."""
+    xyz = np.concatenate([x for x, _ in halo.parts]) if len(halo.parts) > 1 else halo.parts[0][0]
+    ij = np.concatenate([j for _, j in halo.parts]) if len(halo.parts) > 1 else halo.parts[0][1]
+    first, count = halo.first, halo.count
     base = col_min(ij) - 1
     w = int(ij[:, 0].max() - base[0]) + 2
     flat = (ij[:, 1] - base[1]) * w + (ij[:, 0] - base[0])
     own = np.unique(flat[first:first + count])
-    near = np.unique((own[:, None] + (np.array([-w, 0, w])[:, None] + np.array([-1, 0, 1])).ravel()).ravel())
-    pos = np.minimum(np.searchsorted(near, flat), near.size - 1)
-    keep = near[pos] == flat
+    near_ = np.unique((own[:, None] + (np.array([-w, 0, w])[:, None] + np.array([-1, 0, 1])).ravel()).ravel())
+    pos = np.minimum(np.searchsorted(near_, flat), near_.size - 1)
+    keep = near_[pos] == flat
     first = int(np.count_nonzero(keep[:first]))
     xyz, flat = xyz[keep], flat[keep]
     uniq, inverse = np.unique(flat, return_inverse=True)
@@ -238,45 +230,8 @@ def _sparse_block_sums(xyz, ij, first, count, line):
             target = uniq + di * w + dj
             idx = np.minimum(np.searchsorted(uniq, target), size - 1)
             S += M[:, np.where(uniq[idx] == target, idx, size)]
-    return S, inverse, p, first
-
-
-def _mark(line, ij):
-    """The super-cells of a chunk (its cells ``ij``) on the window of the locality bitmap they
-    touch, and that window dilated by one: ``(rows, cols, marked, dilated)``. Cells outside the
-    header's bounds are put on the bitmap's edge: that can only find a chunk not local that is
-    (a whole-file run instead), never miss one."""
-    h, w = line.seen.shape
-    b = (ij - line.b0) // line.g + 1
-    np.clip(b[:, 0], 1, w - 2, out=b[:, 0])
-    np.clip(b[:, 1], 1, h - 2, out=b[:, 1])
-    lo, hi = col_min(b) - 1, col_max(b) + 2          # one super-cell of margin for the dilation
-    m = np.zeros((int(hi[1] - lo[1]), int(hi[0] - lo[0])), bool)
-    m[b[:, 1] - lo[1], b[:, 0] - lo[0]] = True
-    d = m.copy()
-    d[1:, :] |= m[:-1, :]
-    d[:-1, :] |= m[1:, :]
-    e = d.copy()
-    e[:, 1:] |= d[:, :-1]
-    e[:, :-1] |= d[:, 1:]
-    return slice(int(lo[1]), int(hi[1])), slice(int(lo[0]), int(hi[0])), m, e
-
-
-def _check_locality(line, ij):
-    """Mark the next chunk of the file (``ij``: the cells of its points of this line, maybe none);
-    :class:`_NotLocal` when they come near a chunk two or more chunks before."""
-    if len(line.marks) == 2:
-        old = line.marks.pop(0)
-        if old is not None:
-            rows, cols, dilated = old
-            line.seen[rows, cols] |= dilated
-    if ij.shape[0] == 0:
-        line.marks.append(None)
-        return
-    rows, cols, m, dilated = _mark(line, ij)
-    if np.any(m & line.seen[rows, cols]):
-        raise _NotLocal()
-    line.marks.append((rows, cols, dilated))
+    own = slice(first, first + count)
+    return S, inverse[own], tuple(c[own] for c in p)
 
 
 def _quantile_from_top(top, n, q=_Q):
@@ -511,9 +466,9 @@ class _Pass:
         """Cells and locality of the next chunk, then the chunk before it is corrected."""
         for k, line in self.lines.items():
             if line.ready:     # a line not ready has no points in c (c would be held)
-                ij = _cells(self.parts[id(c)][k][1][:, :2], line) if k in self.parts[id(c)] else _NO_CELLS
-                self.cells[(id(c), k)] = ij
-                _check_locality(line, ij)
+                cc = chunk_cells(self.parts[id(c)][k][1][:, :2], line) if k in self.parts[id(c)] else NO_CELLS
+                self.cells[(id(c), k)] = cc
+                check_locality(line, cc)
         self.win.append(c)
         if len(self.win) == 4:
             self.retired.append((self.seq[0], self.win.pop(0)))
@@ -534,8 +489,7 @@ class _Pass:
         from .correction import correct_intensity
 
         sel, xyz = self.parts[id(c)][k]
-        xyz_win, first, ij_win = _halo(window, c, k, self.cells, self.parts)
-        normals = _window_normals(xyz_win, self.lines[k], first, xyz.shape[0], ij=ij_win)
+        normals = _window_normals(_halo(window, c, k, self.cells, self.parts), self.lines[k])
         part = c if isinstance(sel, slice) else c.subset(sel)
         inten = part.dims.get("intensity_original", part.dims.get("intensity"))
         if inten is None:
@@ -583,8 +537,6 @@ class _Pass:
                 _keep_top(self.lines[k], corrected, self.n_file)
         return rec
 
-
-_NO_CELLS = np.zeros((0, 2), np.int64)
 
 
 __all__ = ["correct_intensity_file", "EXTRA_DIMS"]

@@ -1,0 +1,189 @@
+"""The cells of a streamed chunk, its halo, and the check that the points are local in file order
+(:mod:`lidarcal.radiometry.streamed`; docs/scale.md, "Intensity, streamed").
+
+Each chunk's points of one flight line get their cells on the line's normal grid once, when the
+chunk is admitted (:func:`chunk_cells`), with the bounding box of those cells and of every block
+of :data:`HALO_BLOCK` points. The boxes serve twice:
+
+- the halo (:func:`near`): the points of a neighbouring chunk within the box of a chunk's cells
+  plus one cell are found among the blocks whose boxes meet it, not among all of its points
+  (in time order only the end of the chunk before and the start of the chunk after do);
+- the locality bitmap (:func:`mark`): the chunk's cells are marked on a dense grid over their
+  box, one store a point, and that grid is reduced to the bitmap's super-cells (``g`` x ``g``
+  cells) by ``np.logical_or.reduceat`` over its rows and columns; the per-point super-cell
+  arithmetic, an integer division a coordinate, is only needed when the box is too large.
+
+Both give what the point-by-point computations give (the same points in the same order; the
+same bitmap), so the corrected files do not change (``tests/test_scale.py``).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+
+from ..arrays import col_max, col_min
+
+HALO_BLOCK = 4096          # points a block of the chunks' cell boxes
+_MARK_BOX = 4_000_000      # cells: a chunk's occupancy grid up to this many (or one a point), else per point
+
+
+class NotLocal(Exception):
+    """The points are not local enough in file order for the chunk halo."""
+
+
+@dataclass
+class ChunkCells:
+    """The cells ``ij`` (n, 2) of one chunk's points of one flight line, their box ``lo``..``hi``
+    (inclusive; None without points) and the boxes ``bmin``, ``bmax`` (nb, 2) of the blocks of
+    :data:`HALO_BLOCK` points."""
+
+    ij: np.ndarray
+    lo: Optional[np.ndarray] = None
+    hi: Optional[np.ndarray] = None
+    bmin: Optional[np.ndarray] = None
+    bmax: Optional[np.ndarray] = None
+
+
+NO_CELLS = ChunkCells(np.zeros((0, 2), np.int64))
+
+
+def cells(xy, line) -> np.ndarray:
+    """``floor((xy - line.lo) / line.cell) + 1`` as int64: the cells of the line's normal grid,
+    one cell of border (:func:`lidarcal.radiometry.normals.grid_normals`'s grid, shifted)."""
+    n = xy.shape[0]
+    ij = np.empty((n, 2), np.int64)
+    f = np.empty(n)
+    for j in range(2):        # column by column: an (n, 2) - (2,) broadcast runs two-element loops
+        np.subtract(xy[:, j], line.lo[j], out=f)
+        f /= line.cell
+        np.floor(f, out=f)
+        ij[:, j] = f
+    ij += 1
+    return ij
+
+
+def chunk_cells(xy, line) -> ChunkCells:
+    """:class:`ChunkCells` of the points ``xy`` on ``line``'s grid."""
+    ij = cells(xy, line)
+    n = ij.shape[0]
+    if n == 0:
+        return ChunkCells(ij)
+    starts = np.arange(0, n, HALO_BLOCK)
+    cols = [np.ascontiguousarray(ij[:, j]) for j in range(2)]
+    bmin = np.stack([np.minimum.reduceat(c, starts) for c in cols], axis=1)
+    bmax = np.stack([np.maximum.reduceat(c, starts) for c in cols], axis=1)
+    return ChunkCells(ij, col_min(bmin), col_max(bmax), bmin, bmax)
+
+
+def in_box(ij, lo, hi, first, count):
+    """``np.all((ij >= lo) & (ij <= hi), axis=1)`` column by column; the points
+    ``first:first + count`` are taken as inside without a test (a chunk's own points are)."""
+    inside = np.empty(ij.shape[0], bool)
+    inside[first:first + count] = True
+    for a, b in ((0, first), (first + count, ij.shape[0])):
+        if b > a:
+            part = ij[a:b]
+            m = inside[a:b]
+            np.greater_equal(part[:, 0], lo[0], out=m)
+            m &= part[:, 0] <= hi[0]
+            m &= part[:, 1] >= lo[1]
+            m &= part[:, 1] <= hi[1]
+    return inside
+
+
+def near(cc: ChunkCells, lo, hi) -> np.ndarray:
+    """Indices (in order) of the points of ``cc`` whose cells lie in the box ``lo``..``hi``:
+    :func:`in_box` on the blocks whose boxes meet it only."""
+    ij = cc.ij
+    n = ij.shape[0]
+    if n == 0:
+        return np.zeros(0, np.intp)
+    bmin, bmax = cc.bmin, cc.bmax
+    hit = (bmin[:, 0] <= hi[0]) & (bmax[:, 0] >= lo[0]) & (bmin[:, 1] <= hi[1]) & (bmax[:, 1] >= lo[1])
+    hit = np.flatnonzero(hit)
+    if hit.size == 0:
+        return np.zeros(0, np.intp)
+    cut = np.flatnonzero(np.diff(hit) != 1)              # runs of consecutive blocks
+    starts = hit[np.concatenate(([0], cut + 1))] * HALO_BLOCK
+    stops = np.minimum((hit[np.concatenate((cut, [hit.size - 1]))] + 1) * HALO_BLOCK, n)
+    keep = [np.flatnonzero(in_box(ij[a:b], lo, hi, 0, 0)) + a for a, b in zip(starts, stops)]
+    return keep[0] if len(keep) == 1 else np.concatenate(keep)
+
+
+def _supercells(lo, hi, b0, g, size):
+    """The bitmap coordinate of each cell ``lo..hi`` of one axis, ``(c - b0) // g + 1`` clipped to
+    ``1..size - 2`` (cells outside the header's bounds go on the bitmap's edge), and the first
+    cell of each run of equal coordinates (they are consecutive integers)."""
+    b = (np.arange(lo, hi + 1, dtype=np.int64) - b0) // g + 1
+    np.clip(b, 1, size - 2, out=b)
+    starts = np.flatnonzero(np.concatenate(([True], b[1:] != b[:-1])))
+    return b, starts
+
+
+def mark(line, cc: ChunkCells):
+    """The super-cells of a chunk (its cells ``cc``) on the window of the locality bitmap
+    ``line.seen`` they touch, and that window dilated by one: ``(rows, cols, marked, dilated)``.
+    Cells outside the header's bounds are put on the bitmap's edge: that can only find a chunk
+    not local that is (a whole-file run instead), never miss one."""
+    h, w = line.seen.shape
+    ij, lo, hi = cc.ij, cc.lo, cc.hi
+    wb, hb = int(hi[0] - lo[0]) + 1, int(hi[1] - lo[1]) + 1
+    if wb * hb > max(_MARK_BOX, ij.shape[0]):
+        return _mark_points(line, ij)
+    flat = ij[:, 1] - lo[1]
+    flat *= wb
+    flat += ij[:, 0]
+    flat -= lo[0]
+    occ = np.zeros(wb * hb, bool)
+    occ[flat] = True
+    occ = occ.reshape(hb, wb)
+    bx, sx = _supercells(lo[0], hi[0], line.b0[0], line.g, w)
+    by, sy = _supercells(lo[1], hi[1], line.b0[1], line.g, h)
+    if sx.size < bx.size:
+        occ = np.logical_or.reduceat(occ, sx, axis=1)
+    if sy.size < by.size:
+        occ = np.logical_or.reduceat(occ, sy, axis=0)
+    m = np.zeros((occ.shape[0] + 2, occ.shape[1] + 2), bool)     # one super-cell of margin
+    m[1:-1, 1:-1] = occ
+    return (slice(int(by[0]) - 1, int(by[-1]) + 2), slice(int(bx[0]) - 1, int(bx[-1]) + 2), m, _dilate(m))
+
+
+def _mark_points(line, ij):
+    """:func:`mark` point by point (a chunk whose cells' box is too large for a dense grid)."""
+    h, w = line.seen.shape
+    b = (ij - line.b0) // line.g + 1
+    np.clip(b[:, 0], 1, w - 2, out=b[:, 0])
+    np.clip(b[:, 1], 1, h - 2, out=b[:, 1])
+    lo, hi = col_min(b) - 1, col_max(b) + 2          # one super-cell of margin for the dilation
+    m = np.zeros((int(hi[1] - lo[1]), int(hi[0] - lo[0])), bool)
+    m[b[:, 1] - lo[1], b[:, 0] - lo[0]] = True
+    return slice(int(lo[1]), int(hi[1])), slice(int(lo[0]), int(hi[0])), m, _dilate(m)
+
+
+def _dilate(m):
+    d = m.copy()
+    d[1:, :] |= m[:-1, :]
+    d[:-1, :] |= m[1:, :]
+    e = d.copy()
+    e[:, 1:] |= d[:, :-1]
+    e[:, :-1] |= d[:, 1:]
+    return e
+
+
+def check_locality(line, cc: ChunkCells):
+    """Mark the next chunk of the file (``cc``: the cells of its points of this line, maybe none);
+    :class:`NotLocal` when they come near a chunk two or more chunks before."""
+    if len(line.marks) == 2:
+        old = line.marks.pop(0)
+        if old is not None:
+            rows, cols, dilated = old
+            line.seen[rows, cols] |= dilated
+    if cc.ij.shape[0] == 0:
+        line.marks.append(None)
+        return
+    rows, cols, m, dilated = mark(line, cc)
+    if np.any(m & line.seen[rows, cols]):
+        raise NotLocal()
+    line.marks.append((rows, cols, dilated))
