@@ -125,19 +125,43 @@ def cell_moments(flat, p, size):
 
 
 def block_sums(M, w):
-    """The 3 x 3-block sums of cell moments ``M`` (10, h * w, rows of ``w`` cells): each cell
-    adds its nine neighbours in the order (-1, -1), (-1, 0), ... (1, 1). Row-major shifts of the
-    flat grid, correct for every cell off the grid's one-cell border (the border holds no point
-    whose normal is asked for)."""
+    """The 3 x 3-block sums of cell moments ``M`` (10, h * w, rows of ``w`` cells), separably:
+    each cell's row of three ``H = (M[-1] + M[0]) + M[+1]``, then the column of three rows
+    ``B = (H[-w] + H[0]) + H[+w]`` (four additions a cell instead of nine; the streamed path sums
+    in this order too, :func:`block_sums_sparse`). Row-major shifts of the flat grid, correct for
+    every cell off the grid's one-cell border (the border holds no point whose normal is asked
+    for; it is zero)."""
     size = M.shape[1]
-    B = np.zeros_like(M)
+    B = np.empty_like(M)
     a, b = w + 1, size - w - 1
-    if b > a:
-        for di in (-1, 0, 1):
-            for dj in (-1, 0, 1):
-                off = di * w + dj
-                B[:, a:b] += M[:, a + off:b + off]
+    if b <= a:
+        B[:] = 0.0
+        return B
+    B[:, :a] = 0.0
+    B[:, b:] = 0.0
+    H = M[:, :size - 2] + M[:, 1:size - 1]       # H[:, h] is the row sum of cell h + 1
+    H += M[:, 2:]
+    n = b - a
+    inner = B[:, a:b]
+    np.add(H[:, :n], H[:, w:w + n], out=inner)
+    inner += H[:, 2 * w:2 * w + n]
     return B
+
+
+def block_sums_sparse(M, cells, w):
+    """:func:`block_sums` at the sorted flat cells ``cells`` of a grid of rows of ``w`` cells whose
+    moments are the columns of ``M`` (10, cells.size + 1; the last column zero, for cells absent):
+    the same additions in the same order, so the same numbers."""
+    def column(of, targets):
+        idx = np.minimum(np.searchsorted(of, targets), of.size - 1)
+        return np.where(of[idx] == targets, idx, -1)        # -1: the zero column
+
+    rows = np.unique(np.concatenate([cells - w, cells, cells + w]))
+    H = M[:, column(cells, rows - 1)] + M[:, column(cells, rows)]
+    H += M[:, column(cells, rows + 1)]
+    S = H[:, column(rows, cells - w)] + H[:, column(rows, cells)]
+    S += H[:, column(rows, cells + w)]
+    return S
 
 
 def smallest_eigenvector(a00, a01, a02, a11, a12, a22):

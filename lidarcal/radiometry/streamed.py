@@ -42,7 +42,7 @@ from ..progress import check, tick
 from . import normals as _normals
 from .locality import NO_CELLS, ChunkCells, check_locality, chunk_cells, near
 from .locality import NotLocal as _NotLocal
-from .normals import block_sums, cell_moments, centred, normal_frame, normals_from_moments
+from .normals import block_sums, block_sums_sparse, cell_moments, centred, normal_frame, normals_from_moments
 from .strips import EXTRA_DIMS, output_dims
 
 log = logging.getLogger(__name__)
@@ -224,14 +224,8 @@ def _sparse_block_sums(halo, line):
     # the moments plus a zero column for absent neighbours (adding 0.0 is exact)
     M = np.zeros((10, size + 1))
     M[:, :size] = cell_moments(inverse, p, size)
-    S = np.zeros((10, size))
-    for di in (-1, 0, 1):
-        for dj in (-1, 0, 1):
-            target = uniq + di * w + dj
-            idx = np.minimum(np.searchsorted(uniq, target), size - 1)
-            S += M[:, np.where(uniq[idx] == target, idx, size)]
     own = slice(first, first + count)
-    return S, inverse[own], tuple(c[own] for c in p)
+    return block_sums_sparse(M, uniq, w), inverse[own], tuple(c[own] for c in p)
 
 
 def _quantile_from_top(top, n, q=_Q):
