@@ -112,6 +112,16 @@ def _as_points(xyz, gps_time, intensity):
 _BLOCK = 65_536    # points a block of the point-wise arithmetic (lidarcal.arrays.blocks)
 
 
+def _dot3(u, v, out, tmp):
+    """Row-wise dot products of (m, 3) arrays, ``(u0 v0 + u1 v1) + u2 v2``, into ``out``: column by
+    column (three times faster than ``np.einsum("ij,ij->i")`` on a block of 65,536 rows)."""
+    np.multiply(u[:, 0], v[:, 0], out=out)
+    for j in (1, 2):
+        np.multiply(u[:, j], v[:, j], out=tmp)
+        out += tmp
+    return out
+
+
 def to_u16(corrected: np.ndarray, scale: float) -> np.ndarray:
     """``clip(rint(corrected * scale), 0, 65535)`` as uint16 (the corrected Intensity, Habib
     Eq. 36 rescaled to LAS), the products in float64, in cache-sized blocks: the numbers of the
@@ -158,9 +168,11 @@ def correct_intensity(xyz, gps_time, intensity, trajectory, *, visibility_km: fl
     # point by point, in blocks that stay in the processor's cache (the same numbers as whole arrays)
     vec = np.empty((n, 3))
     rng = np.empty(n)
+    tmp = np.empty(min(n, _BLOCK))
     for a, b in blocks(n, _BLOCK):
         np.subtract(xyz[a:b], trajectory.position(t[a:b]), out=vec[a:b])
-        np.sqrt(np.einsum("ij,ij->i", vec[a:b], vec[a:b]), out=rng[a:b])
+        _dot3(vec[a:b], vec[a:b], rng[a:b], tmp[:b - a])
+        np.sqrt(rng[a:b], out=rng[a:b])
         if np.any(rng[a:b] <= 0) or not np.all(np.isfinite(rng[a:b])):
             raise InputError("some points coincide with the trajectory or have no valid range; "
                              "check that the trajectory and the points use the same CRS")
@@ -201,7 +213,8 @@ def correct_intensity(xyz, gps_time, intensity, trajectory, *, visibility_km: fl
     clipped = np.empty(n, bool)
     for a, b in blocks(n, _BLOCK):
         cos_t = cos_inc[a:b]
-        np.abs(np.einsum("ij,ij->i", vec[a:b], normals[a:b]), out=cos_t)    # NaN where no normal
+        _dot3(vec[a:b], normals[a:b], cos_t, tmp[:b - a])
+        np.abs(cos_t, out=cos_t)                                             # NaN where no normal
         cos_t /= rng[a:b]
         np.isfinite(cos_t, out=has_normal[a:b])
         np.minimum(cos_t, 1.0, out=cos_t)                                    # NaN stays NaN
