@@ -431,3 +431,22 @@ def test_streamed_intensity_on_the_real_samples(real_data, tmp_path, monkeypatch
             got = correct_intensity_file(src, out, tr, chunk_size=chunk, diagnostics=diag)
             assert got["streamed"] == (chunk >= local) and got["points"] == s.n
             assert out.read_bytes() == (tmp_path / f"whole{head}.laz").read_bytes()
+
+
+@pytest.mark.parametrize("n, chunk, levels", [(100_001, 7_000, 0), (250_000, 20_000, 0), (250_000, 20_000, 40)])
+def test_top_values_kept_chunk_by_chunk_give_numpys_percentile(n, chunk, levels):
+    """The streamed pass keeps the largest values chunk by chunk, adding only those above the
+    smallest kept one; ties (``levels``: values rounded to a few levels) change nothing."""
+    from types import SimpleNamespace
+
+    from lidarcal.radiometry.streamed import _keep_top, _quantile_from_top
+
+    v = (np.random.default_rng(n).random(n) * 70_000).astype(np.float32)
+    if levels:
+        v = np.round(v / 70_000 * levels).astype(np.float32)
+    line = SimpleNamespace(top=None)
+    for a in range(0, n, chunk):
+        _keep_top(line, v[a:a + chunk], n)
+    k = int(np.ceil(1e-4 * n)) + 2
+    np.testing.assert_array_equal(np.sort(line.top), np.sort(v)[-k:])
+    assert _quantile_from_top(line.top, n) == float(np.quantile(v, 0.9999))

@@ -159,11 +159,18 @@ def _dense_block_sums(halo, line, lo, wl, hl):
     size = wl * hl
     M = cell_moments(local, p, size)
     B = block_sums(M, wl)
+    own = slice(halo.first, halo.first + halo.count)
     cells = np.flatnonzero(M[0] > 0)
+    if cells.size >= _FILLED * size:       # planes on every cell of the grid (an empty one gets NaN)
+        return B, local[own], tuple(c[own] for c in p)
     lut = np.full(size, -1, dtype=np.int64)
     lut[cells] = np.arange(cells.size)
-    own = slice(halo.first, halo.first + halo.count)
     return B.take(cells, axis=1), np.take(lut, local[own]), tuple(c[own] for c in p)
+
+
+# a grid at least this full has its planes fitted on every cell, not gathered to the occupied
+# ones (a swath along a grid axis fills 99 % of a chunk's box; the same plane a cell either way)
+_FILLED = 0.7
 
 
 @dataclass
@@ -243,7 +250,11 @@ def _quantile_from_top(top, n, q=_Q):
 
 
 def _keep_top(line, values, n_total):
+    """Keep the ``k`` largest values seen on the line (a multiset: a value equal to the smallest
+    kept one changes no order statistic of them, so only larger ones are added)."""
     k = int(math.ceil((1.0 - _Q) * n_total)) + 2
+    if line.top is not None and line.top.size >= k:
+        values = values[values > line.top.min()]
     v = values if line.top is None else np.concatenate([line.top, values])
     if v.size > k:
         v = np.partition(v, v.size - k)[v.size - k:]
@@ -516,7 +527,7 @@ class _Pass:
                 out["incidence_angle"][sel] = np.degrees(r.incidence)
             results.append((k, r.corrected, r.n_clipped, r.n_no_normal, r.reference_range, r.extinction))
         orig = c.dims.get("intensity_original", c.dims.get("intensity"))
-        out["intensity_original"] = np.asarray(orig).astype(np.uint16)
+        out["intensity_original"] = np.asarray(orig).astype(np.uint16, copy=False)
         rec = w.record(c, dims={"intensity": out["intensity"]}, extra={k: out[k] for k in self.dims})
         return rec, results
 
