@@ -125,6 +125,34 @@ def test_text_trajectory_errors(tmp_path):
         read_trajectory(f)
 
 
+@pytest.mark.parametrize("sep, fmt", [(",", "%.6f"), (";", "%.9g"), ("\t", "%r"), (" ", "%r"), ("  ", "%.4e")])
+def test_text_trajectory_numbers_are_pythons_floats(tmp_path, sep, fmt):
+    """numpy's parser reads the same doubles as ``float()`` (the rows as written, any notation)."""
+    rng = np.random.default_rng(len(fmt))
+    n = 3000
+    t = 306600000.0 + np.arange(n) * 0.005
+    vals = np.column_stack([t, rng.normal(5e5, 1e3, n), rng.normal(5.4e6, 1e3, n), rng.normal(1e3, 10, n),
+                            rng.normal(0, 1e-3, n) * 10.0 ** rng.integers(-6, 3, n)])
+    rows = [sep.join(["%.6f" % r[0]] + [fmt % v for v in r[1:]]) for r in vals]
+    f = tmp_path / "t.txt"
+    f.write_text(sep.join(["GpsTime", "X", "Y", "Z", "Roll"]) + "\n" + "\n".join(rows) + "\n")
+    tr = read_trajectory(f, crs="EPSG:32611")
+    want = np.array([[float(s) for s in (r.split() if sep.strip() == "" else r.split(sep))] for r in rows])
+    np.testing.assert_array_equal(tr.time, want[:, 0])
+    np.testing.assert_array_equal(tr.xyz, want[:, 1:4])
+    np.testing.assert_array_equal(tr.roll, np.radians(want[:, 4]))
+
+
+def test_text_trajectory_quoted_and_short_rows(tmp_path):
+    f = tmp_path / "t.csv"
+    f.write_text('time,X,Y,Z\n"1.0","2",3,4\n2,3,4,5\n3,4,5,6\n')      # quotes: through csv
+    tr = read_trajectory(f, crs="EPSG:32611")
+    assert tr.time.tolist() == [1.0, 2.0, 3.0] and tr.xyz[0].tolist() == [2.0, 3.0, 4.0]
+    f.write_text("time,X,Y,Z\n1,2,3,4\n2,3,4\n3,4,5,6\n")
+    with pytest.raises(InputError):
+        read_trajectory(f, crs="EPSG:32611")
+
+
 def test_control_points(tmp_path):
     f = tmp_path / "c.csv"
     f.write_text("id,x,y,z\nA,1,2,3\nB,4,5,\n")
