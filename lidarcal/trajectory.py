@@ -126,7 +126,13 @@ class Trajectory:
 
     @property
     def sample_interval(self) -> float:
-        return float(np.median(np.diff(self.time)))
+        """The median time step (s); computed once per time array (a streamed product asks for it
+        chunk by chunk, and an hour of 200 Hz records has 720,000 steps)."""
+        c = self.__dict__.get("_interval_cache")
+        if c is None or c[0] is not self.time:
+            c = (self.time, float(np.median(self._steps()[0])))
+            self.__dict__["_interval_cache"] = c
+        return c[1]
 
     def check_covers(self, t, what: str = "points", time_system: Optional[str] = None,
                      max_gap: Optional[float] = None) -> None:
@@ -160,8 +166,8 @@ class Trajectory:
                 f"{int(outside.sum())} of {t.size} {what} (GPS time {t0:.3f}-{t1:.3f} s) lie outside the "
                 f"trajectory ({a:.3f}-{b:.3f} s); use a trajectory that covers the whole flight line")
         gap = max(10 * self.sample_interval, 0.5) if max_gap is None else max_gap
-        steps = np.diff(self.time)
-        big = np.nonzero(steps > gap)[0]
+        steps = self._steps()[0]
+        big = self._gaps(gap)
         if big.size and finite:     # only the gaps within [t0, t1] can hold points
             big = big[(self.time[big + 1] > t0) & (self.time[big] <= t1)]
         if big.size:
@@ -173,6 +179,15 @@ class Trajectory:
                     f"{int(bad.sum())} {what} fall in trajectory gaps (the first from {self.time[j]:.3f} to "
                     f"{self.time[j + 1]:.3f} s, {steps[j]:.2f} s long, longer than {gap:.2f} s); fill the "
                     "trajectory or drop those points")
+
+    def _gaps(self, gap: float) -> np.ndarray:
+        """Indices ``j`` of the steps ``T[j+1] - T[j]`` longer than ``gap``, kept for the last gap
+        asked for (each chunk of a streamed product asks again)."""
+        c = self.__dict__.get("_gaps_cache")
+        if c is None or c[0] is not self.time or c[1] != gap:
+            c = (self.time, gap, np.nonzero(self._steps()[0] > gap)[0])
+            self.__dict__["_gaps_cache"] = c
+        return c[2]
 
     # --- interpolation ----------------------------------------------------------------
     def _steps(self):

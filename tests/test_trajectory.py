@@ -238,3 +238,23 @@ def test_gap_check_only_looks_at_gaps_within_the_times():
         gap.check_covers(np.array([25.0, 35.0, 45.0, 36.0]))
     with pytest.raises(TimeSpanError, match="gap"):
         gap.check_covers(np.array([np.nan, 15.0, 5.0]))
+
+
+def test_sample_interval_and_gaps_follow_a_new_time_array():
+    """They are kept per time array (a streamed product checks every chunk): a new array counts."""
+    from lidarcal.errors import TimeSpanError
+    from lidarcal.trajectory import Trajectory
+
+    t = 100.0 + np.arange(2000) * 0.01
+    tr = Trajectory(time=t, xyz=np.column_stack([np.arange(2000.0), np.zeros(2000), np.full(2000, 500.0)]))
+    assert tr.sample_interval == pytest.approx(0.01)
+    tr.check_covers(np.array([105.005]))
+    t2 = t.copy()
+    t2[1000:] += 5.0                                    # a 5 s gap from 109.99 s
+    tr.time = t2
+    assert tr.sample_interval == pytest.approx(0.01)
+    with pytest.raises(TimeSpanError, match="gaps"):
+        tr.check_covers(np.array([112.0]))
+    tr.time = t * 2.0 - 100.0                            # every step 0.02 s, no gap
+    assert tr.sample_interval == pytest.approx(0.02)
+    tr.check_covers(np.array([112.0]))
