@@ -450,3 +450,43 @@ def test_top_values_kept_chunk_by_chunk_give_numpys_percentile(n, chunk, levels)
     k = int(np.ceil(1e-4 * n)) + 2
     np.testing.assert_array_equal(np.sort(line.top), np.sort(v)[-k:])
     assert _quantile_from_top(line.top, n) == float(np.quantile(v, 0.9999))
+
+
+def test_streamed_intensity_of_a_line_at_an_angle_to_the_grid(setup, tmp_path, monkeypatch):
+    """A flight line at 37 degrees to the grid: a chunk fills a third of its cells' box, and the
+    neighbours' points in the rest of the box enter no block. The halo keeps only those near the
+    chunk's cells and the sums run on the compact grid of its rows' spans: the file is still the
+    whole-file one byte for byte, and so it is on the box's grid and on the sorted cells."""
+    import lidarcal.radiometry.streamed as streamed
+    from lidarcal.radiometry.streamed import correct_intensity_file
+    from lidarcal.trajectory import Trajectory
+
+    _, src, strip, traj, _ = setup
+    a = np.radians(37.0)
+    c = strip.xyz[:, :2].mean(axis=0)
+
+    def turn(xyz):
+        out = np.array(xyz, float)
+        d = out[:, :2] - c
+        out[:, 0] = c[0] + d[:, 0] * np.cos(a) - d[:, 1] * np.sin(a)
+        out[:, 1] = c[1] + d[:, 0] * np.sin(a) + d[:, 1] * np.cos(a)
+        return out
+
+    line = tmp_path / "turned.laz"
+    write_las(line, strip, xyz=turn(strip.xyz))
+    tr = Trajectory(time=traj.time, xyz=turn(traj.xyz), crs=traj.crs, time_system=traj.time_system)
+    _whole_intensity(tmp_path / "whole.laz", line, tr)
+    whole = (tmp_path / "whole.laz").read_bytes()
+    used = []
+    compact = streamed._compact_block_sums
+    monkeypatch.setattr(streamed, "_compact_block_sums", lambda *a: used.append(1) or compact(*a))
+    s = correct_intensity_file(line, tmp_path / "stream.laz", tr, chunk_size=6000)
+    assert s["streamed"] and used, "the compact grid was not used"
+    assert (tmp_path / "stream.laz").read_bytes() == whole
+    for name, value in (("_COMPACT", 0.0), ("_NEED", 10.0), ("_DENSE_CELLS", 0)):   # box grid; no cut; sorted
+        with monkeypatch.context() as mp:
+            mp.setattr(streamed, name, value)
+            n = len(used)
+            correct_intensity_file(line, tmp_path / f"stream{name}.laz", tr, chunk_size=6000)
+            assert len(used) == n, name
+        assert (tmp_path / f"stream{name}.laz").read_bytes() == whole, name

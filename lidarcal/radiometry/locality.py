@@ -112,6 +112,23 @@ def near(cc: ChunkCells, lo, hi) -> np.ndarray:
     return keep[0] if len(keep) == 1 else np.concatenate(keep)
 
 
+def neighbourhood(cc: ChunkCells):
+    """The cells within one cell of the chunk's cells ``cc``, as a flat bool grid over their box
+    plus one cell (``cc.lo - 1`` .. ``cc.hi + 1``, rows of ``cc.hi[0] - cc.lo[0] + 3`` cells): the
+    only cells whose moments enter the chunk's 3 x 3 blocks. A flight line at an angle to the
+    grid fills its box far less than one along an axis (a third at 37 degrees), and the points of
+    the neighbouring chunks in the rest of the box enter no block."""
+    lo = cc.lo - 1
+    wl, hl = int(cc.hi[0] - lo[0]) + 2, int(cc.hi[1] - lo[1]) + 2
+    flat = cc.ij[:, 1] - lo[1]
+    flat *= wl
+    flat += cc.ij[:, 0]
+    flat -= lo[0]
+    occ = np.zeros(wl * hl, bool)
+    occ[flat] = True
+    return _dilate(occ.reshape(hl, wl)).ravel()
+
+
 def _supercells(lo, hi, b0, g, size):
     """The bitmap coordinate of each cell ``lo..hi`` of one axis, ``(c - b0) // g + 1`` clipped to
     ``1..size - 2`` (cells outside the header's bounds go on the bitmap's edge), and the first
