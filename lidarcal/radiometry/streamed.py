@@ -214,8 +214,9 @@ def _compact_block_sums(halo, line):
     col = cells - rows * W + np.take(L, rows)    # the column in the box
     up = (rows - 1) * W + col - np.take(L, rows - 1)
     down = (rows + 1) * W + col - np.take(L, rows + 1)
-    S = H[:, up - 1] + H[:, cells - 1]
-    S += H[:, down - 1]
+    S = np.take(H, up - 1, axis=1)
+    S += np.take(H, cells - 1, axis=1)
+    S += np.take(H, down - 1, axis=1)
     lut = np.full(size, -1, dtype=np.int64)
     lut[cells] = np.arange(cells.size)
     return S, np.take(lut, flat[own]), tuple(c[own] for c in p)
