@@ -3,10 +3,11 @@ and calibrate, whole-file (today's path) and streamed (docs/scale.md).
 
 Usage:
   python benchmarks/scale.py [--sizes 1,4,16] [--ops read,readwrite,apply,...] [--chunk 500000]
-                             [--whole-max 4] [--rounds N] [--dir DIR] [--keep] [--json FILE]
+                             [--heading DEG] [--whole-max 4] [--rounds N] [--dir DIR] [--keep] [--json FILE]
 
 For each size (millions of points) a synthetic LAZ strip pair is written (two opposite flight
-lines over a smooth terrain, 200 kHz, point format 6, EPSG:32611; the trajectory as text):
+lines over a smooth terrain, 200 kHz, point format 6, EPSG:32611; the trajectory as text; flown
+to grid north and south, or at ``--heading`` degrees to the grid):
 ``line1.laz`` holds the first line (the size asked for), ``line2.laz`` the second (for
 calibrate). Each operation runs in its own subprocess; its wall time and peak resident set
 (``os.wait4`` rusage of that child: the largest resident set of the child and its worker
@@ -63,15 +64,25 @@ def _line(i, duration):
     return t1, (X0 + SEP, Y0 + SPEED * duration), -1.0
 
 
-def write_trajectory(path, duration):
+def _turn(x, y, heading):
+    """(x, y) turned about (X0, Y0) so that a line flown to grid north flies ``heading`` degrees
+    (clockwise from grid north): the lines at an angle to the grid, as most real flights are."""
+    if not heading:
+        return x, y
+    a = np.radians(heading)
+    dx, dy = np.asarray(x, float) - X0, np.asarray(y, float) - Y0
+    return X0 + dx * np.cos(a) + dy * np.sin(a), Y0 - dx * np.sin(a) + dy * np.cos(a)
+
+
+def write_trajectory(path, duration, heading=0.0):
     rows = []
     for i in (0, 1):
         ts, (xs, ys), d = _line(i, duration)
         t = ts - 1.0 + np.arange(0, duration + 2.0, 0.005)
         y = ys + d * SPEED * (t - ts)
-        heading = 0.0 if d > 0 else 180.0
+        hd = 0.0 if d > 0 else 180.0
         rows.append(np.column_stack([t, np.full_like(t, xs), y, np.full_like(t, ALT),
-                                     np.zeros_like(t), np.zeros_like(t), np.full_like(t, heading)]))
+                                     np.zeros_like(t), np.zeros_like(t), np.full_like(t, hd)]))
     # the turn between the lines: a straight join (no points fall there)
     a, b = rows[0][-1], rows[1][0]
     tj = np.arange(a[0] + 0.5, b[0] - 0.25, 0.5)
@@ -79,13 +90,16 @@ def write_trajectory(path, duration):
     join = np.column_stack([tj, a[1] + f * (b[1] - a[1]), a[2] + f * (b[2] - a[2]), np.full_like(tj, ALT),
                             np.zeros_like(tj), np.zeros_like(tj), a[6] + f * (b[6] - a[6])])
     allr = np.vstack([rows[0], join, rows[1]])
+    allr[:, 1], allr[:, 2] = _turn(allr[:, 1], allr[:, 2], heading)
+    allr[:, 6] = (allr[:, 6] + heading) % 360.0
     with open(path, "w") as fh:
         fh.write("GpsTime,X,Y,Z,Roll,Pitch,Heading\n")
         np.savetxt(fh, allr, fmt=["%.6f", "%.4f", "%.4f", "%.4f", "%.7f", "%.7f", "%.7f"], delimiter=",")
 
 
-def write_line(path, i, n, duration, seed, chunk=1_000_000):
-    """A LAZ flight line of ``n`` points written chunk by chunk (laspy's writer)."""
+def write_line(path, i, n, duration, seed, chunk=1_000_000, heading=0.0):
+    """A LAZ flight line of ``n`` points written chunk by chunk (laspy's writer), turned to
+    ``heading`` (:func:`_turn`)."""
     import laspy
     import pyproj
 
@@ -109,7 +123,8 @@ def write_line(path, i, n, duration, seed, chunk=1_000_000):
                 z = terrain(x, ys_t)
             z = z + rng.normal(0, 0.02, m)
             rec = laspy.ScaleAwarePointRecord.zeros(m, header=header)
-            rec.x, rec.y, rec.z = x, ys_t, z
+            rec.x, rec.y = _turn(x, ys_t, heading)
+            rec.z = z
             rec.gps_time = t
             rec.intensity = np.clip(rng.normal(1200, 150, m) * (1 + 0.3 * np.cos(x / 40.0)), 0, 65535).astype(np.uint16)
             rec.return_number = np.ones(m, np.uint8)
@@ -120,19 +135,19 @@ def write_line(path, i, n, duration, seed, chunk=1_000_000):
             w.write_points(rec)
 
 
-def make_data(folder: Path, n: int, seed: int = 1):
+def make_data(folder: Path, n: int, seed: int = 1, heading: float = 0.0):
     folder.mkdir(parents=True, exist_ok=True)
     duration = n / RATE
     if not (folder / ".complete").exists():
-        write_trajectory(folder / "trajectory.csv", duration)
-        write_line(folder / "line1.laz", 0, n, duration, seed)
+        write_trajectory(folder / "trajectory.csv", duration, heading)
+        write_line(folder / "line1.laz", 0, n, duration, seed, heading=heading)
         (folder / ".complete").write_text("1")
     return folder
 
 
-def make_line2(folder: Path, n: int, seed: int = 1):
+def make_line2(folder: Path, n: int, seed: int = 1, heading: float = 0.0):
     if not (folder / "line2.laz").exists():
-        write_line(folder / "line2.laz", 1, n, n / RATE, seed)
+        write_line(folder / "line2.laz", 1, n, n / RATE, seed, heading=heading)
 
 
 def make_calibration(path):
@@ -424,6 +439,9 @@ def main(argv=None) -> int:
                     help="operations (add calibrate, read2, or read6, calibrate6, calibrate6_dask for the "
                          "calibration ratio on the 6-strip mission)")
     ap.add_argument("--chunk", type=int, default=500_000, help="points per chunk of the streamed runs")
+    ap.add_argument("--heading", type=float, default=0.0,
+                    help="the lines' heading from grid north, degrees (default 0: along the grid; most real "
+                         "flights are at an angle to it, e.g. 37)")
     ap.add_argument("--whole-max", type=float, default=4.0,
                     help="run the whole-file operations (*_whole, calibrate) only up to this many million "
                          "points (default 4: they need ~250-400 bytes a point)")
@@ -458,13 +476,13 @@ def main(argv=None) -> int:
           f"{'B/pt':>6s} {'CPU s':>7s} {'CPU x rw':>8s}")
     for size in sizes:
         n = int(round(size * 1e6))
-        folder = root / f"{size:g}M"
+        folder = root / (f"{size:g}M" + (f"_h{args.heading:g}" if args.heading else ""))
         # the data are made in a child process: a child inherits its parent's peak resident
         # set (Linux keeps ru_maxrss across fork and exec), so a mission simulated here would
         # set the floor of every measured peak
-        _in_child(make_data, folder, n)
+        _in_child(make_data, folder, n, 1, args.heading)
         if any(o in ("calibrate", "read2") for o in ops):
-            _in_child(make_line2, folder, n)
+            _in_child(make_line2, folder, n, 1, args.heading)
         if any(o in ("read6", "calibrate6", "calibrate6_dask") for o in ops):
             _in_child(make_mission6, root)
         make_calibration(folder / "calibration.json")
