@@ -54,8 +54,6 @@ _Q = 0.9999                # the percentile of correct_intensity's u16 scale
 _HELD = 3                  # more than this many heads of points held waiting for frames: not local
 
 
-
-
 @dataclass
 class _Line:
     """One flight line (point source id): its head until the frame is known, then the frame."""
@@ -141,23 +139,9 @@ def _dense_block_sums(halo, line, lo, wl, hl):
     """Block sums (10, K) of the K occupied cells of the chunk's bounding box (plus one cell),
     on a dense local grid: the moments per cell by ``np.bincount`` over the halo's points (file
     order), the 3 x 3 block as ``grid_normals`` adds them
-    (:func:`lidarcal.radiometry.normals.block_sums`). The local cells and the centred
-    coordinates are written part by part into one array each (no stack of the parts). Returns
+    (:func:`lidarcal.radiometry.normals.block_sums`; the points by :func:`_stack`). Returns
     ``(S, the own points' columns of S, the own points' centred coordinates)``."""
-    n = sum(xyz.shape[0] for xyz, _ in halo.parts)
-    local = np.empty(n, np.int64)
-    p = tuple(np.empty(n) for _ in range(3))
-    a = 0
-    for xyz, ij in halo.parts:
-        b = a + xyz.shape[0]
-        seg = local[a:b]
-        np.subtract(ij[:, 1], lo[1], out=seg)
-        seg *= wl
-        seg += ij[:, 0]
-        seg -= lo[0]
-        for j in range(3):
-            np.subtract(xyz[:, j], line.c0[j], out=p[j][a:b])
-        a = b
+    local, p = _stack(halo, line, lo, wl)
     size = wl * hl
     M = cell_moments(local, p, size)
     B = block_sums(M, wl)
@@ -175,6 +159,30 @@ def _dense_block_sums(halo, line, lo, wl, hl):
 _FILLED = 0.7
 
 
+def _stack(halo, line, lo, width, first_col=None):
+    """The halo's points' cells on a grid of rows of ``width`` cells from the box's corner ``lo``
+    (row ``r`` starting at the box's column ``first_col[r]``, 0 without it) and their coordinates
+    about the line's moment centre, written part by part into one array each (no stack of the
+    parts): ``(flat cells, (x, y, z))``."""
+    n = sum(xyz.shape[0] for xyz, _ in halo.parts)
+    flat = np.empty(n, np.int64)
+    p = tuple(np.empty(n) for _ in range(3))
+    a = 0
+    for xyz, ij in halo.parts:
+        b = a + xyz.shape[0]
+        seg = flat[a:b]
+        np.subtract(ij[:, 1], lo[1], out=seg)
+        row_first = None if first_col is None else np.take(first_col, seg)
+        seg *= width
+        seg += ij[:, 0]
+        seg -= lo[0]
+        if row_first is not None:
+            seg -= row_first
+        for j in range(3):
+            np.subtract(xyz[:, j], line.c0[j], out=p[j][a:b])
+        a = b
+    return flat, p
+
 
 def _compact_block_sums(halo, line):
     """Block sums (10, K) of the K cells of the chunk's own points, on a compact grid: each row
@@ -185,23 +193,8 @@ def _compact_block_sums(halo, line):
     ``(H[up] + H[0]) + H[down]`` gathered at the chunk's cells: the additions and the order of
     :func:`lidarcal.radiometry.normals.block_sums` on the whole grid. Returns ``(S, the own
     points' columns of S, the own points' centred coordinates)``."""
-    lo, W, L = halo.own.lo - 1, halo.width, halo.first_col
-    n = sum(xyz.shape[0] for xyz, _ in halo.parts)
-    flat = np.empty(n, np.int64)
-    p = tuple(np.empty(n) for _ in range(3))
-    a = 0
-    for xyz, ij in halo.parts:         # part by part into one array each (no stack of the parts)
-        b = a + xyz.shape[0]
-        seg = flat[a:b]
-        np.subtract(ij[:, 1], lo[1], out=seg)
-        row_first = np.take(L, seg)
-        seg *= W
-        seg += ij[:, 0]
-        seg -= lo[0]
-        seg -= row_first
-        for j in range(3):
-            np.subtract(xyz[:, j], line.c0[j], out=p[j][a:b])
-        a = b
+    W, L = halo.width, halo.first_col
+    flat, p = _stack(halo, line, halo.own.lo - 1, W, L)
     size = W * L.size
     M = cell_moments(flat, p, size)
     H = M[:, :size - 2] + M[:, 1:size - 1]      # H[:, h]: the row sum of cell h + 1
