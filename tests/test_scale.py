@@ -230,7 +230,7 @@ def _merged(tmp_path, paths, order=None):
 
 
 def test_streamed_intensity_is_the_whole_file_correction(setup, tmp_path, monkeypatch):
-    import lidarcal.radiometry.streamed as streamed
+    import lidarcal.radiometry.halo as halo
     from lidarcal.cli import main
     from lidarcal.radiometry.streamed import correct_intensity_file
 
@@ -242,7 +242,7 @@ def test_streamed_intensity_is_the_whole_file_correction(setup, tmp_path, monkey
     assert (s["n_clipped"], s["n_no_normal"], s["normal_cell"]) == (r.n_clipped, r.n_no_normal, r.normal_cell)
     assert (tmp_path / "stream.laz").read_bytes() == whole
     with monkeypatch.context() as mp:      # the sparse block sums (chunks spread over a large area)
-        mp.setattr(streamed, "_DENSE_CELLS", 0)
+        mp.setattr(halo, "_DENSE_CELLS", 0)
         correct_intensity_file(src, tmp_path / "sparse.laz", traj, chunk_size=7000)
     assert (tmp_path / "sparse.laz").read_bytes() == whole
     assert main(["intensity", str(src), str(tmp_path / "cli.laz"), "-t", str(m.csv_path), "--chunk-size", "20000",
@@ -457,7 +457,7 @@ def test_streamed_intensity_of_a_line_at_an_angle_to_the_grid(setup, tmp_path, m
     neighbours' points in the rest of the box enter no block. The halo keeps only those near the
     chunk's cells and the sums run on the compact grid of its rows' spans: the file is still the
     whole-file one byte for byte, and so it is on the box's grid and on the sorted cells."""
-    import lidarcal.radiometry.streamed as streamed
+    import lidarcal.radiometry.halo as halo
     from lidarcal.radiometry.streamed import correct_intensity_file
     from lidarcal.trajectory import Trajectory
 
@@ -478,14 +478,14 @@ def test_streamed_intensity_of_a_line_at_an_angle_to_the_grid(setup, tmp_path, m
     _whole_intensity(tmp_path / "whole.laz", line, tr)
     whole = (tmp_path / "whole.laz").read_bytes()
     used = []
-    compact = streamed._compact_block_sums
-    monkeypatch.setattr(streamed, "_compact_block_sums", lambda *a: used.append(1) or compact(*a))
+    compact = halo._compact_block_sums
+    monkeypatch.setattr(halo, "_compact_block_sums", lambda *a: used.append(1) or compact(*a))
     s = correct_intensity_file(line, tmp_path / "stream.laz", tr, chunk_size=6000)
     assert s["streamed"] and used, "the compact grid was not used"
     assert (tmp_path / "stream.laz").read_bytes() == whole
     for name, value in (("_COMPACT", 0.0), ("_NEED", 10.0), ("_DENSE_CELLS", 0)):   # box grid; no cut; sorted
         with monkeypatch.context() as mp:
-            mp.setattr(streamed, name, value)
+            mp.setattr(halo, name, value)
             n = len(used)
             correct_intensity_file(line, tmp_path / f"stream{name}.laz", tr, chunk_size=6000)
             assert len(used) == n, name
