@@ -170,6 +170,32 @@ def test_grid_normals_of_a_tilted_plane():
     assert 0.5 < cell < 3
 
 
+@pytest.mark.parametrize("band_cells", [3_000, 20_000, 60_000])
+def test_grid_normals_in_bands_of_rows_are_the_one_grid_normals(monkeypatch, band_cells):
+    """A grid larger than BAND_CELLS is fitted band by band (a line at an angle to the grid, in
+    time order, with roofs and trees that refuse some planes): the same normals, bit for bit."""
+    import lidarcal.radiometry.normals as N
+
+    rng = np.random.default_rng(band_cells)
+    n = 60_000
+    a = np.radians(37.0)
+    u, v = rng.uniform(0, 900, n), rng.uniform(-60, 60, n)
+    order = np.argsort(u + rng.uniform(0, 2, n))            # swept along the line
+    u, v = u[order], v[order]
+    x, y = 1000 + u * np.cos(a) - v * np.sin(a), 2000 + u * np.sin(a) + v * np.cos(a)
+    z = 0.05 * u + np.where((u % 100) < 20, 8.0 + rng.normal(0, 0.6, n), rng.normal(0, 0.02, n))
+    xyz = np.column_stack([x, y, z])
+    one, cell = grid_normals(xyz)
+    monkeypatch.setattr(N, "BAND_CELLS", band_cells)
+    bands = N._banded_normals
+    used = []
+    monkeypatch.setattr(N, "_banded_normals", lambda *a: used.append(1) or bands(*a))
+    banded, cell2 = grid_normals(xyz)
+    assert cell2 == cell and used
+    assert np.isnan(one[:, 0]).any() and not np.isnan(one[:, 0]).all()
+    np.testing.assert_array_equal(banded, one)
+
+
 def test_bad_inputs_give_clear_messages():
     s = _scene(2000)
     with pytest.raises(InputError, match="no GPS time"):

@@ -84,26 +84,71 @@ def grid_normals(xyz, cell: float = None, min_points: int = 5, max_rms: float = 
     n = xyz.shape[0]
     if n == 0:
         raise InputError("no points: cannot estimate surface normals of an empty cloud")
-    xy = xyz[:, :2]
     cell, origin, c0 = normal_frame(xyz, cell, points_per_cell)
-    ij = np.floor((xy - origin) / cell).astype(np.int64)
+    ij = np.empty((n, 2), np.int64)
+    f = np.empty(n)
+    for j in range(2):          # floor((xy - origin) / cell), column by column (the same numbers)
+        np.subtract(xyz[:, j], origin[j], out=f)
+        f /= cell
+        np.floor(f, out=f)
+        ij[:, j] = f
     ij -= col_min(ij) - 1                                       # 1-cell border for the 3x3 block
     w = int(ij[:, 0].max()) + 2
     h = int(ij[:, 1].max()) + 2
-    if w * h > 200_000_000:
+    if w > 100_000_000 or h > 100_000_000:
         raise InputError(f"normal grid of {w} x {h} cells is too large; give a larger cell size")
-    flat = ij[:, 1] * w + ij[:, 0]
     # local coordinates about the head's centre keep the moment sums well conditioned
     p = centred(xyz, c0)
-    size = w * h
+    if w * h <= BAND_CELLS:
+        flat = ij[:, 1] * w + ij[:, 0]
+        normals = _block_normals(flat, p, w * h, w, slice(None), min_points, max_rms, max_offset)
+    else:
+        normals = _banded_normals(ij, p, w, h, min_points, max_rms, max_offset)
+    return normals, float(cell)
+
+
+BAND_CELLS = 1_000_000   # a grid up to this many cells in one piece, a larger one in bands of rows (80 bytes
+#                        a cell for each of the moments, the row sums and the block sums)
+
+
+def _block_normals(flat, p, size, w, own, min_points, max_rms, max_offset):
+    """The normals of the points ``own`` (a slice) of the points in the cells ``flat`` of a grid
+    of ``size`` cells in rows of ``w`` (``p``: their centred coordinates): the moments, the block
+    sums, the planes of the occupied cells and each point's plane."""
     M = cell_moments(flat, p, size)
     B = block_sums(M, w)
     cells = np.flatnonzero(M[0] > 0)          # occupied cells only
     lut = np.full(size, -1, dtype=np.int64)
     lut[cells] = np.arange(cells.size)
-    inverse = lut[flat]
+    inverse = lut[flat[own]]
     S = B.take(cells, axis=1)
-    return normals_from_moments(S, p, inverse, min_points, max_rms, max_offset), float(cell)
+    return normals_from_moments(S, tuple(c[own] for c in p), inverse, min_points, max_rms, max_offset)
+
+
+def _banded_normals(ij, p, w, h, min_points, max_rms, max_offset):
+    """:func:`grid_normals` on a grid of more than :data:`BAND_CELLS` cells, band of rows by band
+    of rows, each with the row above and the row below it: the memory of a band, whatever the
+    cloud's extent (a long line at an angle to the grid covers a box many times its area). The
+    points are ordered by row with a stable sort, so each cell still adds its points in file
+    order: the same sums, the same normals."""
+    rows = ij[:, 1]
+    order = np.argsort(rows, kind="stable")
+    srows = rows[order]
+    R = max(1, BAND_CELLS // w - 2)
+    out = np.empty((rows.size, 3))
+    for r0 in range(1, h - 1, R):
+        r1 = min(r0 + R, h - 1)                                # the band's own rows r0 .. r1 - 1
+        a, s0, s1, b = np.searchsorted(srows, [r0 - 1, r0, r1, r1 + 1])
+        if s1 == s0:
+            continue
+        idx = order[a:b]
+        flat = np.take(rows, idx) - (r0 - 1)
+        flat *= w
+        flat += np.take(ij[:, 0], idx)
+        pb = tuple(np.take(c, idx) for c in p)
+        out[order[s0:s1]] = _block_normals(flat, pb, (r1 - r0 + 2) * w, w, slice(s0 - a, s1 - a),
+                                           min_points, max_rms, max_offset)
+    return out
 
 
 def centred(xyz, c0):
