@@ -20,7 +20,7 @@ import numpy as np
 
 from ..arrays import col_min
 from .locality import ChunkCells, near, neighbourhood
-from .normals import block_sums, block_sums_sparse, cell_moments, centred, normals_from_moments
+from .normals import block_sums, block_sums_sparse, cell_columns, cell_moments, centred, normals_from_moments
 
 
 def window_normals(halo, line, min_points=5, max_rms=0.15, max_offset=0.25):
@@ -57,9 +57,7 @@ def _dense_block_sums(halo, line, lo, wl, hl):
     cells = np.flatnonzero(M[0] > 0)
     if cells.size >= _FILLED * size:       # planes on every cell of the grid (an empty one gets NaN)
         return B, local[own], tuple(c[own] for c in p)
-    lut = np.full(size, -1, dtype=np.int64)
-    lut[cells] = np.arange(cells.size)
-    return B.take(cells, axis=1), np.take(lut, local[own]), tuple(c[own] for c in p)
+    return B.take(cells, axis=1), cell_columns(cells, size, local[own]), tuple(c[own] for c in p)
 
 
 # a grid at least this full has its planes fitted on every cell, not gathered to the occupied
@@ -118,22 +116,18 @@ def _compact_block_sums(halo, line):
     S = np.take(H, up - 1, axis=1)
     S += np.take(H, cells - 1, axis=1)
     S += np.take(H, down - 1, axis=1)
-    lut = np.full(size, -1, dtype=np.int64)
-    lut[cells] = np.arange(cells.size)
-    return S, np.take(lut, flat[own]), tuple(c[own] for c in p)
+    return S, cell_columns(cells, size, flat[own]), tuple(c[own] for c in p)
 
 
 @dataclass
 class Halo:
     """The points of one flight line that enter the normals of one chunk: ``parts`` (xyz, cells)
-    in file order, the chunk's own points being part ``index``, from point ``first`` of the
-    stack, ``count`` of them; ``own`` their :class:`~.locality.ChunkCells`. The block sums are
+    in file order, the chunk's own points from point ``first`` of their stack, ``count`` of them; ``own`` their :class:`~.locality.ChunkCells`. The block sums are
     taken on the box's grid (``dense``), on the compact grid of ``width`` cells a row from
     ``first_col`` (the first cell of each row of the box, in its columns), or on the sorted cells
     (neither)."""
 
     parts: list
-    index: int
     first: int
     count: int
     own: ChunkCells
@@ -155,13 +149,13 @@ def chunk_halo(window, c, k, cells, parts) -> Halo:
     wl, hl = int(hi[0] - lo[0]) + 1, int(hi[1] - lo[1]) + 1
     fits = _DENSE_CELLS > 0 and wl * hl <= max(_BOX_CELLS, 8 * n)
     need = None
-    out, index, first = [], 0, 0
+    out, first = [], 0
     for x in window:
         if k not in parts[id(x)]:
             continue
         xyz = parts[id(x)][k][1]
         if x is c:
-            index, first = len(out), sum(a.shape[0] for a, _ in out)
+            first = sum(a.shape[0] for a, _ in out)
             out.append((xyz, own.ij))
             continue
         cx = cells[(id(x), k)]
@@ -180,7 +174,7 @@ def chunk_halo(window, c, k, cells, parts) -> Halo:
     if width and not width * hl <= min(_COMPACT * wl * hl, max(_DENSE_CELLS, n)):
         width, first_col = 0, None
     dense = not width and _DENSE_CELLS > 0 and wl * hl <= max(_DENSE_CELLS, n)
-    return Halo(out, index, first, n, own, dense, width, first_col)
+    return Halo(out, first, n, own, dense, width, first_col)
 
 
 _NEED = 0.05      # neighbours' points in the box above this share of the chunk's: cut to its cells' neighbourhood
@@ -194,7 +188,6 @@ def _compact_grid(need, wl, hl):
     first_col = np.where(any_, need.argmax(axis=1), 0)
     last = np.where(any_, wl - 1 - need[:, ::-1].argmax(axis=1), 0)
     return int((last - first_col).max()) + 1, first_col
-
 
 
 def _sparse_block_sums(halo, line):

@@ -118,11 +118,17 @@ def _block_normals(flat, p, size, w, own, min_points, max_rms, max_offset):
     M = cell_moments(flat, p, size)
     B = block_sums(M, w)
     cells = np.flatnonzero(M[0] > 0)          # occupied cells only
-    lut = np.full(size, -1, dtype=np.int64)
-    lut[cells] = np.arange(cells.size)
-    inverse = lut[flat[own]]
+    inverse = cell_columns(cells, size, flat[own])
     S = B.take(cells, axis=1)
     return normals_from_moments(S, tuple(c[own] for c in p), inverse, min_points, max_rms, max_offset)
+
+
+def cell_columns(cells, size, flat):
+    """The column of each point's cell ``flat`` among the sorted cells ``cells`` of a grid of
+    ``size`` cells (the block sums gathered to those cells: ``B.take(cells, axis=1)``)."""
+    lut = np.full(size, -1, dtype=np.int64)
+    lut[cells] = np.arange(cells.size)
+    return np.take(lut, flat)
 
 
 def _banded_normals(ij, p, w, h, min_points, max_rms, max_offset):
