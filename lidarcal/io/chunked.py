@@ -29,6 +29,7 @@ from typing import Dict, Iterator, Optional
 import numpy as np
 
 from ..errors import InputError
+from . import header_stats
 from .atomic import atomic_path
 from .las import LazyDims, Strip, _check_readable, _parse_crs, _raw_scan_angle, _time_system
 
@@ -127,9 +128,11 @@ def chunk_strip(las, source: ChunkSource, first: int) -> Strip:
     pts = las.points
     raw = pts.array
     xyz = np.empty((len(raw), 3))
-    for j, name in enumerate("XYZ"):      # laspy's (raw * scale) + offset, into one array
-        np.multiply(raw[name], pts.scales[j], out=xyz[:, j])
-        xyz[:, j] += pts.offsets[j]
+    col = np.empty(len(raw))
+    for j, name in enumerate("XYZ"):      # laspy's (raw * scale) + offset, a contiguous column at a time
+        np.multiply(raw[name], pts.scales[j], out=col)
+        col += pts.offsets[j]
+        xyz[:, j] = col
     gps = np.asarray(las["gps_time"], dtype=np.float64) if "gps_time" in las.point_format.dimension_names else None
     s = Strip(xyz=xyz, gps_time=gps, dims=LazyDims(las), crs=source.crs, time_system=source.time_system,
               path=str(source.path), las=las, name=source.name)
@@ -188,8 +191,10 @@ def output_record(header, chunk: Strip, xyz=None, dims: Optional[Dict[str, np.nd
     else:
         rec = laspy.ScaleAwarePointRecord.zeros(n, header=h)
         if _is_prefix(src.array.dtype, rec.array.dtype):    # extra bytes appended: copy the rows' bytes
-            rec.array.view(np.uint8).reshape(n, -1)[:, :src.array.dtype.itemsize] = \
-                src.array.view(np.uint8).reshape(n, -1)
+            k = src.array.dtype.itemsize                     # as one k-byte element a row (not k uint8)
+            head = np.dtype({"names": ["head"], "formats": [f"V{k}"], "offsets": [0],
+                             "itemsize": rec.array.dtype.itemsize})
+            rec.array.view(head)["head"] = src.array.view(f"V{k}")
         else:
             for name in src.array.dtype.names:
                 rec.array[name] = src.array[name]
@@ -266,6 +271,7 @@ class ChunkWriter:
             self._fh = open(tmp, "wb+")
             self._writer = laspy.LasWriter(self._fh, self.header, do_compress=self.path.suffix.lower() == ".laz",
                                            closefd=False)
+            header_stats.install(self._writer.header)     # laspy's statistics, faster (same bytes)
         except Exception as exc:
             self._ctx.__exit__(type(exc), exc, exc.__traceback__)
             raise InputError(f"could not write {self.path}: {exc}") from exc
