@@ -490,3 +490,27 @@ def test_streamed_intensity_of_a_line_at_an_angle_to_the_grid(setup, tmp_path, m
             correct_intensity_file(line, tmp_path / f"stream{name}.laz", tr, chunk_size=6000)
             assert len(used) == n, name
         assert (tmp_path / f"stream{name}.laz").read_bytes() == whole, name
+
+
+def test_column_major_chunks_and_their_row_gathers(setup, tmp_path):
+    """``open_chunks(order="F")`` gives the row-major chunks' numbers in columns; ``take_rows``
+    and the column-wise subtraction give numpy's rows (the streamed intensity reads this way)."""
+    from lidarcal.arrays import take_rows
+    from lidarcal.io.chunked import open_chunks
+    from lidarcal.radiometry.correction import _subtract_rows
+
+    path = setup[1]
+    with open_chunks(path) as a, open_chunks(path, order="F") as b:
+        for ca, cb in zip(a.chunks(40_000), b.chunks(40_000)):
+            assert ca.xyz.flags.c_contiguous and cb.xyz.flags.f_contiguous
+            assert ca.xyz.tobytes() == np.ascontiguousarray(cb.xyz).tobytes()
+            idx = np.flatnonzero(np.arange(ca.n) % 7 == 3)
+            assert take_rows(cb.xyz, idx).tobytes("F") == np.take(ca.xyz, idx, axis=0).tobytes("F")
+            assert take_rows(ca.xyz, idx).flags.c_contiguous
+            pos = ca.xyz[::-1] * 0.5
+            out_a, out_b = np.empty_like(pos), np.empty_like(pos)
+            _subtract_rows(ca.xyz, pos, out_a)
+            _subtract_rows(cb.xyz, pos, out_b)
+            assert out_a.tobytes() == out_b.tobytes() == (ca.xyz - pos).tobytes()
+    with pytest.raises(ValueError, match="order"):
+        open_chunks(path, order="K")

@@ -52,11 +52,18 @@ class OffsetOverflow(Exception):
 
 
 class ChunkSource:
-    """An open LAS/LAZ file read in chunks: ``header``, ``n``, ``crs``, ``time_system``."""
+    """An open LAS/LAZ file read in chunks: ``header``, ``n``, ``crs``, ``time_system``.
 
-    def __init__(self, path, decompression_selection=None):
+    ``order``: the memory layout of each chunk's coordinates (N, 3): ``"C"`` (rows, as
+    :func:`lidarcal.io.las.read_las` gives them) or ``"F"`` (columns: for a caller that works
+    column by column, such as the streamed intensity; the same numbers)."""
+
+    def __init__(self, path, decompression_selection=None, order: str = "C"):
         import laspy
 
+        if order not in ("C", "F"):
+            raise ValueError(f"order must be 'C' or 'F', got {order!r}")
+        self.order = order
         self.path = Path(path)
         _check_readable(self.path)
         kw = {} if decompression_selection is None else {"decompression_selection": decompression_selection}
@@ -127,12 +134,16 @@ def chunk_strip(las, source: ChunkSource, first: int) -> Strip:
     """A :class:`Strip` of one chunk (coordinates as float64, GPS time, lazy dimensions)."""
     pts = las.points
     raw = pts.array
-    xyz = np.empty((len(raw), 3))
-    col = np.empty(len(raw))
+    n = len(raw)
+    columns = getattr(source, "order", "C") == "F"
+    xyz = np.empty((3, n)).T if columns else np.empty((n, 3))
+    col = None if columns else np.empty(n)
     for j, name in enumerate("XYZ"):      # laspy's (raw * scale) + offset, a contiguous column at a time
-        np.multiply(raw[name], pts.scales[j], out=col)
-        col += pts.offsets[j]
-        xyz[:, j] = col
+        c = xyz[:, j] if columns else col
+        np.multiply(raw[name], pts.scales[j], out=c)
+        c += pts.offsets[j]
+        if not columns:
+            xyz[:, j] = c
     gps = np.asarray(las["gps_time"], dtype=np.float64) if "gps_time" in las.point_format.dimension_names else None
     s = Strip(xyz=xyz, gps_time=gps, dims=LazyDims(las), crs=source.crs, time_system=source.time_system,
               path=str(source.path), las=las, name=source.name)
@@ -140,9 +151,9 @@ def chunk_strip(las, source: ChunkSource, first: int) -> Strip:
     return s
 
 
-def open_chunks(path, decompression_selection=None) -> ChunkSource:
-    """Open ``path`` for chunked reading (use as a context manager)."""
-    return ChunkSource(path, decompression_selection)
+def open_chunks(path, decompression_selection=None, order: str = "C") -> ChunkSource:
+    """Open ``path`` for chunked reading (use as a context manager); ``order`` as :class:`ChunkSource`."""
+    return ChunkSource(path, decompression_selection, order)
 
 
 def stream_bounds(path, fn=None, chunk_size: int = DEFAULT_CHUNK):

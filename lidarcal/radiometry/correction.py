@@ -122,6 +122,16 @@ def _dot3(u, v, out, tmp):
     return out
 
 
+def _subtract_rows(u, v, out):
+    """``np.subtract(u, v, out=out)`` of (m, 3) arrays; column by column when ``u`` is column-major
+    (numpy runs a mixed-layout subtraction at a quarter of the speed)."""
+    if u.flags.f_contiguous and not u.flags.c_contiguous:
+        for j in range(3):
+            np.subtract(u[:, j], v[:, j], out=out[:, j])
+    else:
+        np.subtract(u, v, out=out)
+
+
 def to_u16(corrected: np.ndarray, scale: float) -> np.ndarray:
     """``clip(rint(corrected * scale), 0, 65535)`` as uint16 (the corrected Intensity, Habib
     Eq. 36 rescaled to LAS), the products in float64, in cache-sized blocks: the numbers of the
@@ -170,7 +180,7 @@ def correct_intensity(xyz, gps_time, intensity, trajectory, *, visibility_km: fl
     rng = np.empty(n)
     tmp = np.empty(min(n, _BLOCK))
     for a, b in blocks(n, _BLOCK):
-        np.subtract(xyz[a:b], trajectory.position(t[a:b]), out=vec[a:b])
+        _subtract_rows(xyz[a:b], trajectory.position(t[a:b]), vec[a:b])
         _dot3(vec[a:b], vec[a:b], rng[a:b], tmp[:b - a])
         np.sqrt(rng[a:b], out=rng[a:b])
         if np.any(rng[a:b] <= 0) or not np.all(np.isfinite(rng[a:b])):

@@ -18,7 +18,7 @@ from typing import Optional
 
 import numpy as np
 
-from ..arrays import col_min
+from ..arrays import col_min, take_rows
 from .locality import ChunkCells, near, neighbourhood
 from .normals import block_sums, block_sums_sparse, cell_columns, cell_moments, centred, normals_from_moments
 
@@ -162,14 +162,14 @@ def chunk_halo(window, c, k, cells, parts) -> Halo:
         keep = near(cx, lo, hi)
         if keep.size == 0:
             continue
-        ij = np.take(cx.ij, keep, axis=0)
+        ij = take_rows(cx.ij, keep)
         if need is None and fits and keep.size > _NEED * n:     # a line at an angle to the grid
             need = neighbourhood(own)
         if need is not None:
             m = np.take(need, (ij[:, 1] - lo[1]) * wl + (ij[:, 0] - lo[0]))
             if not m.all():
                 keep, ij = keep[m], ij[m]
-        out.append((np.take(xyz, keep, axis=0), ij))
+        out.append((take_rows(xyz, keep), ij))
     width, first_col = _compact_grid(need, wl, hl) if need is not None else (0, None)
     if width and not width * hl <= min(_COMPACT * wl * hl, max(_DENSE_CELLS, n)):
         width, first_col = 0, None

@@ -50,10 +50,11 @@ NO_CELLS = ChunkCells(np.zeros((0, 2), np.int64))
 
 
 def cells(xy, line) -> np.ndarray:
-    """``floor((xy - line.lo) / line.cell) + 1`` as int64: the cells of the line's normal grid,
-    one cell of border (:func:`lidarcal.radiometry.normals.grid_normals`'s grid, shifted)."""
+    """``floor((xy - line.lo) / line.cell) + 1`` as int64 (n, 2), column-major: the cells of the
+    line's normal grid, one cell of border (:func:`lidarcal.radiometry.normals.grid_normals`'s
+    grid, shifted)."""
     n = xy.shape[0]
-    ij = np.empty((n, 2), np.int64)
+    ij = np.empty((2, n), np.int64).T       # column-major: each column contiguous, as it is used
     f = np.empty(n)
     for j in range(2):        # column by column: an (n, 2) - (2,) broadcast runs two-element loops
         np.subtract(xy[:, j], line.lo[j], out=f)

@@ -35,6 +35,7 @@ from typing import Dict, Optional
 
 import numpy as np
 
+from ..arrays import take_rows
 from ..errors import InputError
 from ..io.chunked import DEFAULT_CHUNK, ChunkWriter, OffsetOverflow, open_chunks
 from ..progress import check, tick
@@ -111,7 +112,7 @@ def _parts(c):
     out = {}
     for sid in np.unique(ids):
         sel = np.flatnonzero(ids == sid)
-        out[int(sid)] = (sel, np.take(c.xyz, sel, axis=0))
+        out[int(sid)] = (sel, take_rows(c.xyz, sel))
     return out
 
 
@@ -246,7 +247,7 @@ def _main_pass(in_path, out_path, trajectory, chunk_size, normal_cell, scale, di
     window), and their records written in file order."""
     import concurrent.futures as cf
 
-    with open_chunks(in_path) as src:
+    with open_chunks(in_path, order="F") as src:         # coordinates by column (the halo's arithmetic)
         hdr = src.header
         run = _Pass(trajectory, normal_cell, scale, diagnostics, cancel, options, src.n,
                     (np.array(hdr.mins[:2], float), np.array(hdr.maxs[:2], float)))
