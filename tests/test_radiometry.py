@@ -384,3 +384,24 @@ def test_correct_by_source_fits_normals_within_each_flight_line():
     one = correct_strip(strip.subset(src == 2), s["traj"], extinction=0.0)
     np.testing.assert_array_equal(split.corrected[src == 2], one.corrected)
     assert split.options["flight_lines"] == 2
+
+
+@pytest.mark.parametrize("n", [1, 2, 9, 8193, 250_001])
+def test_frame_means_and_cell_size_are_the_broadcast_numbers(n):
+    """normal_frame's column means are ``mean(axis=0)`` of a row-major copy, bit for bit, in either
+    layout; default_cell's column-wise cells are the broadcast's."""
+    from lidarcal.radiometry import normals as N
+
+    rng = np.random.default_rng(n)
+    a = rng.normal(0, 1, (n, 3)) * np.array([300.0, 200.0, 5.0]) + np.array([5e5, 5.4e6, 100.0])
+    want = np.ascontiguousarray(a).mean(axis=0).tobytes()
+    assert N._column_means(a).tobytes() == want
+    assert N._column_means(np.asfortranarray(a)).tobytes() == want
+    sub = a[:, :2][::3]
+    mn, mx = sub.min(axis=0), sub.max(axis=0)
+    span = np.maximum(mx - mn, 1e-6)
+    cell = max(float(np.sqrt(4.0 * span[0] * span[1] / sub.shape[0])), 1e-3)
+    ij = np.floor((sub - mn) / cell).astype(np.int64)
+    occupied = int(np.count_nonzero(np.bincount(ij[:, 1] * (int(ij[:, 0].max()) + 1) + ij[:, 0])))
+    want_cell = float(np.sqrt(4.0 / (sub.shape[0] / (occupied * cell * cell) * 3)))
+    assert N.default_cell_from_sample(sub, 3) == want_cell

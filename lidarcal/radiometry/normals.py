@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..arrays import blocks, col_min
+from ..arrays import blocks, col_max, col_min
 from ..errors import InputError
 
 FRAME_POINTS = 1_000_000     # the head of a cloud that fixes its normal grid (module docstring)
@@ -44,13 +44,23 @@ def default_cell(xy: np.ndarray, points_per_cell: float = 4.0) -> float:
 def default_cell_from_sample(sub, step, points_per_cell=4.0) -> float:
     """:func:`default_cell` from its subsample ``sub = xy[::step]``."""
     m = sub.shape[0]
-    mn, mx = sub.min(axis=0), sub.max(axis=0)
+    mn, mx = col_min(sub), col_max(sub)
     span = np.maximum(mx - mn, 1e-6)
     cell = max(float(np.sqrt(points_per_cell * span[0] * span[1] / max(m, 1))), 1e-3)
-    # refine with the occupied area at that cell size (voids do not count as area)
-    ij = np.floor((sub - mn) / cell).astype(np.int64)
-    w = int(ij[:, 0].max()) + 1
-    occupied = int(np.count_nonzero(np.bincount(ij[:, 1] * w + ij[:, 0])))
+    # refine with the occupied area at that cell size (voids do not count as area); the cells
+    # floor((sub - mn) / cell) column by column (the same numbers as the broadcast)
+    f = np.empty(m)
+    cols = []
+    for j in range(2):
+        np.subtract(sub[:, j], mn[j], out=f)
+        f /= cell
+        np.floor(f, out=f)
+        cols.append(f.astype(np.int64))
+    i, j = cols
+    w = int(i.max()) + 1
+    j *= w
+    j += i
+    occupied = int(np.count_nonzero(np.bincount(j)))
     density = m / (occupied * cell * cell)
     return float(np.sqrt(points_per_cell / (density * step)))
 
@@ -58,14 +68,23 @@ def default_cell_from_sample(sub, step, points_per_cell=4.0) -> float:
 def normal_frame(xyz, cell: float = None, points_per_cell: float = 4.0):
     """``(cell, origin (2,), centre (3,))`` of the normal grid of ``xyz`` from its head
     ``xyz[:FRAME_POINTS]`` (module docstring): :func:`default_cell` of the head (unless ``cell``
-    is given), the head's minimum x, y and its mean (numpy's order, on a C-contiguous copy, so
-    a streamed caller that stacks the same rows gets the same numbers)."""
-    head = np.ascontiguousarray(xyz[:FRAME_POINTS], dtype=float)
+    is given), the head's minimum x, y and its mean, each column summed in point order
+    (:func:`_column_means`), whatever the array's layout, so a streamed caller that stacks the
+    same rows gets the same numbers)."""
+    head = np.asarray(xyz[:FRAME_POINTS], dtype=float)
     if cell is None:
         cell = default_cell(head[:, :2], points_per_cell)
     if not cell > 0:
         raise InputError(f"normal cell size must be positive, got {cell}")
-    return float(cell), col_min(head[:, :2]), head.mean(axis=0)
+    return float(cell), col_min(head[:, :2]), _column_means(head)
+
+
+def _column_means(a) -> np.ndarray:
+    """The mean of each column, its sum taken in row order (``np.cumsum``: sequential), over the
+    number of rows: the numbers of ``np.ascontiguousarray(a).mean(axis=0)``, whose reduction
+    over the rows of a row-major array is sequential too (tested), without the copy."""
+    n = a.shape[0]
+    return np.array([np.cumsum(a[:, j])[-1] if n else np.nan for j in range(a.shape[1])]) / n
 
 
 def grid_normals(xyz, cell: float = None, min_points: int = 5, max_rms: float = 0.15,
