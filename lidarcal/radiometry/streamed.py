@@ -191,10 +191,10 @@ def _whole_file(in_path, out_path, trajectory, diagnostics, options):
 
 
 class _Pipeline:
-    """Read the next chunk and compress the previous one on two threads while the current one
-    is computed, as :func:`lidarcal.streaming.map_file` does (lazrs holds the interpreter lock
-    while it codes: docs/scale.md, section 1); the records are written in file order, one at a
-    time. ``enabled=False``: in line."""
+    """Read the next chunks and compress the previous one on threads while the current one is
+    computed, as :func:`lidarcal.streaming.map_file` does (lazrs holds the interpreter lock while
+    it codes: docs/scale.md, section 1); the records are written in file order, one at a time.
+    ``enabled=False``: in line."""
 
     def __init__(self, writer, enabled: bool = True):
         self.writer, self.enabled, self.n = writer, enabled, 0
@@ -207,17 +207,49 @@ class _Pipeline:
             self._ex = cf.ThreadPoolExecutor(max_workers=2)
         return self
 
-    def read_ahead(self, it):
+    def read_ahead(self, it, depth: int = 2):
+        """The chunks of ``it``, read up to ``depth`` ahead on a thread of their own (the frame,
+        the cells and the first corrections then run while the next chunks decompress)."""
         if not self.enabled:
             yield from it
             return
-        nxt = self._ex.submit(next, it, None)
-        while True:
-            c = nxt.result()
-            if c is None:
-                return
-            nxt = self._ex.submit(next, it, None)
-            yield c
+        import queue
+        import threading
+
+        q = queue.Queue(maxsize=depth)
+        stop = threading.Event()
+
+        def put(item):
+            while not stop.is_set():
+                try:
+                    q.put(item, timeout=0.05)
+                    return True
+                except queue.Full:
+                    continue
+            return False
+
+        def reader():
+            try:
+                for c in it:
+                    if not put((c, None)):
+                        return
+                put((None, None))
+            except BaseException as exc:       # re-raised by the consumer
+                put((None, exc))
+
+        th = threading.Thread(target=reader, name="lidarcal-read-ahead", daemon=True)
+        th.start()
+        try:
+            while True:
+                c, exc = q.get()
+                if exc is not None:
+                    raise exc
+                if c is None:
+                    return
+                yield c
+        finally:
+            stop.set()
+            th.join()
 
     def write(self, rec):
         self.n += len(rec)
