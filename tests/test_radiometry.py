@@ -405,3 +405,28 @@ def test_frame_means_and_cell_size_are_the_broadcast_numbers(n):
     occupied = int(np.count_nonzero(np.bincount(ij[:, 1] * (int(ij[:, 0].max()) + 1) + ij[:, 0])))
     want_cell = float(np.sqrt(4.0 / (sub.shape[0] / (occupied * cell * cell) * 3)))
     assert N.default_cell_from_sample(sub, 3) == want_cell
+
+
+@pytest.mark.parametrize("w,h", [(1, 1), (3, 3), (5, 4), (935, 40), (40, 900), (3000, 5)])
+def test_block_sums_in_runs_are_the_whole_grid_sums(w, h):
+    """block_sums in cache-sized runs: the separable whole-grid additions bit for bit, whatever
+    the run length; the 9-cell sums to rounding; the one-cell border zero."""
+    from lidarcal.radiometry.normals import block_sums
+
+    rng = np.random.default_rng(w * h)
+    M = rng.normal(0, 1, (10, w * h)) * np.array([1.0, 1e3, 1e6, 1.0, 1e-3, 1.0, 1.0, 5.0, 1.0, 1.0])[:, None]
+    size = w * h
+    want = np.zeros_like(M)
+    a, b = w + 1, size - w - 1
+    if b > a:
+        H = M[:, :size - 2] + M[:, 1:size - 1]
+        H += M[:, 2:]
+        want[:, a:b] = H[:, :b - a] + H[:, w:w + b - a]
+        want[:, a:b] += H[:, 2 * w:2 * w + b - a]
+    for block in (0, 1, 7, 4096):
+        assert block_sums(M, w, block).tobytes() == want.tobytes()
+    if h >= 3 and w >= 3:
+        G = M.reshape(10, h, w)
+        nine = sum(G[:, 1 + dy:h - 1 + dy, 1 + dx:w - 1 + dx] for dy in (-1, 0, 1) for dx in (-1, 0, 1))
+        inner = block_sums(M, w).reshape(10, h, w)[:, 1:h - 1, 1:w - 1]
+        np.testing.assert_allclose(inner, nine, rtol=1e-12, atol=1e-9)

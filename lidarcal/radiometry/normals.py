@@ -189,18 +189,24 @@ def cell_moments(flat, p, size):
     M[0] = np.bincount(flat, minlength=size)
     for j, v in enumerate((px, py, pz), start=1):
         M[j] = np.bincount(flat, v, minlength=size)
+    ab = np.empty_like(px)
     for j, (a, b) in enumerate(((px, px), (px, py), (px, pz), (py, py), (py, pz), (pz, pz)), start=4):
-        M[j] = np.bincount(flat, a * b, minlength=size)
+        M[j] = np.bincount(flat, np.multiply(a, b, out=ab), minlength=size)
     return M
 
 
-def block_sums(M, w):
+def block_sums(M, w, block: int = 0):
     """The 3 x 3-block sums of cell moments ``M`` (10, h * w, rows of ``w`` cells), separably:
     each cell's row of three ``H = (M[-1] + M[0]) + M[+1]``, then the column of three rows
     ``B = (H[-w] + H[0]) + H[+w]`` (four additions a cell instead of nine; the streamed path sums
     in this order too, :func:`block_sums_sparse`). Row-major shifts of the flat grid, correct for
     every cell off the grid's one-cell border (the border holds no point whose normal is asked
-    for; it is zero)."""
+    for; it is zero).
+
+    One moment at a time, in runs of ``block`` cells (default :data:`_SUM_BLOCK`, at least
+    ``4 w``) with the row sums of the ``w`` cells either side, so that what a run reads and
+    writes stays in the processor's cache (a grid of 145,000 cells: 1.16 MB a moment); the same
+    additions, so the same numbers."""
     size = M.shape[1]
     B = np.empty_like(M)
     a, b = w + 1, size - w - 1
@@ -209,13 +215,22 @@ def block_sums(M, w):
         return B
     B[:, :a] = 0.0
     B[:, b:] = 0.0
-    H = M[:, :size - 2] + M[:, 1:size - 1]       # H[:, h] is the row sum of cell h + 1
-    H += M[:, 2:]
-    n = b - a
-    inner = B[:, a:b]
-    np.add(H[:, :n], H[:, w:w + n], out=inner)
-    inner += H[:, 2 * w:2 * w + n]
+    block = max(block or _SUM_BLOCK, 4 * w)
+    H = np.empty(min(block, b - a) + 2 * w)
+    for m, out_row in zip(M, B):
+        for c0 in range(a, b, block):
+            c1 = min(c0 + block, b)
+            n = c1 - c0
+            h = H[:n + 2 * w]                      # h[k]: the row sum of cell c0 - w + k
+            np.add(m[c0 - w - 1:c1 + w - 1], m[c0 - w:c1 + w], out=h)
+            h += m[c0 - w + 1:c1 + w + 1]
+            out = out_row[c0:c1]
+            np.add(h[:n], h[w:w + n], out=out)
+            out += h[2 * w:2 * w + n]
     return B
+
+
+_SUM_BLOCK = 16_384     # cells a run of block_sums (with its 2 w cells of row sums: in cache)
 
 
 def block_sums_sparse(M, cells, w):
@@ -293,7 +308,8 @@ def normals_from_moments(S, p, inverse, min_points, max_rms, max_offset):
     out = np.empty((n, 3))
     for a, b in blocks(n, _POINT_BLOCK):
         idx = inverse[a:b]
-        o = np.take(normal, idx, axis=0)          # normal[inverse] (np.take: the same rows, faster)
+        # normal[inverse] into the output (mode "wrap": unbuffered; the indices are valid)
+        o = np.take(normal, idx, axis=0, out=out[a:b], mode="wrap")
         # distance of each point from its block's plane: |n . p - n . centroid|
         offset = p[0][a:b] * o[:, 0]
         offset += p[1][a:b] * o[:, 1]
@@ -301,7 +317,6 @@ def normals_from_moments(S, p, inverse, min_points, max_rms, max_offset):
         offset -= np.take(d_cell, idx)
         np.abs(offset, out=offset)
         o[~(offset <= max_offset)] = np.nan
-        out[a:b] = o
     return out
 
 
