@@ -459,6 +459,8 @@ def main(argv=None) -> int:
         # the import of the engine is not timed: the operation alone is
         import laspy  # noqa: F401
         import lidarcal.calibration  # noqa: F401
+        import lidarcal.radiometry.streamed  # noqa: F401
+        import lidarcal.raster_stream  # noqa: F401
         import lidarcal.streaming  # noqa: F401
 
         t0 = time.perf_counter()
