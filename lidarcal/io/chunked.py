@@ -55,8 +55,9 @@ class ChunkSource:
     """An open LAS/LAZ file read in chunks: ``header``, ``n``, ``crs``, ``time_system``.
 
     ``order``: the memory layout of each chunk's coordinates (N, 3): ``"C"`` (rows, as
-    :func:`lidarcal.io.las.read_las` gives them) or ``"F"`` (columns: for a caller that works
-    column by column, such as the streamed intensity; the same numbers)."""
+    :func:`lidarcal.io.las.read_las` gives them) or ``"F"`` (columns, and the GPS times copied
+    out of the records: for a caller that works column by column, such as the streamed
+    intensity; the same numbers)."""
 
     def __init__(self, path, decompression_selection=None, order: str = "C"):
         import laspy
@@ -145,6 +146,8 @@ def chunk_strip(las, source: ChunkSource, first: int) -> Strip:
         if not columns:
             xyz[:, j] = c
     gps = np.asarray(las["gps_time"], dtype=np.float64) if "gps_time" in las.point_format.dimension_names else None
+    if columns and gps is not None:       # a contiguous copy for the column-wise caller
+        gps = np.ascontiguousarray(gps)
     s = Strip(xyz=xyz, gps_time=gps, dims=LazyDims(las), crs=source.crs, time_system=source.time_system,
               path=str(source.path), las=las, name=source.name)
     s.first = first
