@@ -103,8 +103,6 @@ def _compact_block_sums(halo, line):
     flat, p = _stack(halo, line, halo.own.lo - 1, W, L)
     size = W * L.size
     M = cell_moments(flat, p, size)
-    H = M[:, :size - 2] + M[:, 1:size - 1]      # H[:, h]: the row sum of cell h + 1
-    H += M[:, 2:]
     own = slice(halo.first, halo.first + halo.count)
     occ = np.zeros(size, bool)
     occ[flat[own]] = True
@@ -113,9 +111,15 @@ def _compact_block_sums(halo, line):
     col = cells - rows * W + np.take(L, rows)    # the column in the box
     up = (rows - 1) * W + col - np.take(L, rows - 1)
     down = (rows + 1) * W + col - np.take(L, rows + 1)
-    S = np.take(H, up - 1, axis=1)
-    S += np.take(H, cells - 1, axis=1)
-    S += np.take(H, down - 1, axis=1)
+    S = np.empty((M.shape[0], cells.size))
+    h = np.empty(size - 2)                       # h[k]: the row sum of cell k + 1, one moment at a time
+    g = np.empty(cells.size)
+    for m, out in zip(M, S):                     # (np.take mode "wrap": unbuffered; the indices are valid)
+        np.add(m[:size - 2], m[1:size - 1], out=h)
+        h += m[2:]
+        np.take(h, up - 1, out=out, mode="wrap")
+        out += np.take(h, cells - 1, out=g, mode="wrap")
+        out += np.take(h, down - 1, out=g, mode="wrap")
     return S, cell_columns(cells, size, flat[own]), tuple(c[own] for c in p)
 
 
