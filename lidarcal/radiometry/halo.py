@@ -172,7 +172,8 @@ def chunk_halo(window, c, k, cells, parts) -> Halo:
         if need is not None:
             m = np.take(need, (ij[:, 1] - lo[1]) * wl + (ij[:, 0] - lo[0]))
             if not m.all():
-                keep, ij = keep[m], ij[m]
+                sel = np.flatnonzero(m)             # (a boolean index of a column-major array is slow)
+                keep, ij = np.take(keep, sel), take_rows(ij, sel)
         out.append((take_rows(xyz, keep), ij))
     width, first_col = _compact_grid(need, wl, hl) if need is not None else (0, None)
     if width and not width * hl <= min(_COMPACT * wl * hl, max(_DENSE_CELLS, n)):
@@ -209,7 +210,8 @@ def _sparse_block_sums(halo, line):
     pos = np.minimum(np.searchsorted(near_, flat), near_.size - 1)
     keep = near_[pos] == flat
     first = int(np.count_nonzero(keep[:first]))
-    xyz, flat = xyz[keep], flat[keep]
+    sel = np.flatnonzero(keep)
+    xyz, flat = take_rows(xyz, sel), np.take(flat, sel)
     uniq, inverse = np.unique(flat, return_inverse=True)
     size = uniq.size
     p = centred(xyz, line.c0)
