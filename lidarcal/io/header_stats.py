@@ -73,9 +73,9 @@ def install(header) -> bool:
 
 
 def _agrees() -> bool:
-    """Whether :func:`grow` gives laspy's ``LasHeader.grow`` on a probe record (once a process):
-    the header's bytes after two calls, with extra bytes, several return numbers and a NaN-free
-    and a NaN time."""
+    """Whether :func:`grow` gives laspy's ``LasHeader.grow`` on probe records (once a process):
+    the statistics after three calls, in point formats 6, 1 and 3, with an extra dimension,
+    return numbers 0 to 5 and a NaN time in the last call."""
     global _AGREES
     if _AGREES is None:
         _AGREES = _probe()

@@ -126,10 +126,10 @@ def _compact_block_sums(halo, line):
 @dataclass
 class Halo:
     """The points of one flight line that enter the normals of one chunk: ``parts`` (xyz, cells)
-    in file order, the chunk's own points from point ``first`` of their stack, ``count`` of them; ``own`` their :class:`~.locality.ChunkCells`. The block sums are
-    taken on the box's grid (``dense``), on the compact grid of ``width`` cells a row from
-    ``first_col`` (the first cell of each row of the box, in its columns), or on the sorted cells
-    (neither)."""
+    in file order, the chunk's own points from point ``first`` of their stack, ``count`` of
+    them; ``own`` their :class:`~.locality.ChunkCells`. The block sums are taken on the box's
+    grid (``dense``), on the compact grid of ``width`` cells a row from ``first_col`` (the first
+    cell of each row of the box, in its columns), or on the sorted cells (neither)."""
 
     parts: list
     first: int
