@@ -111,15 +111,18 @@ def _compact_block_sums(halo, line):
     col = cells - rows * W + np.take(L, rows)    # the column in the box
     up = (rows - 1) * W + col - np.take(L, rows - 1)
     down = (rows + 1) * W + col - np.take(L, rows + 1)
+    up -= 1                                      # the columns of h of the cells above, at, below
+    down -= 1
+    at = cells - 1
     S = np.empty((M.shape[0], cells.size))
     h = np.empty(size - 2)                       # h[k]: the row sum of cell k + 1, one moment at a time
     g = np.empty(cells.size)
     for m, out in zip(M, S):                     # (np.take mode "wrap": unbuffered; the indices are valid)
         np.add(m[:size - 2], m[1:size - 1], out=h)
         h += m[2:]
-        np.take(h, up - 1, out=out, mode="wrap")
-        out += np.take(h, cells - 1, out=g, mode="wrap")
-        out += np.take(h, down - 1, out=g, mode="wrap")
+        np.take(h, up, out=out, mode="wrap")
+        out += np.take(h, at, out=g, mode="wrap")
+        out += np.take(h, down, out=g, mode="wrap")
     return S, cell_columns(cells, size, flat[own]), tuple(c[own] for c in p)
 
 
