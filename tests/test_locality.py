@@ -89,3 +89,41 @@ def test_check_locality_finds_a_chunk_returning_two_chunks_later():
         L.check_locality(line, back)
     L.check_locality(line, L.NO_CELLS)                  # a chunk without points of this line
     assert line.marks[-1] is None
+
+
+def test_halo_cuts_every_neighbour_when_one_needs_it():
+    """A chunk at an angle to the grid whose earlier neighbour has few points in its box and the
+    later one many: both are cut to the cells near the chunk's (the compact grid holds only
+    those), and its normals are the whole-cloud normals, bit for bit. Before the cut was decided
+    on all neighbours, the earlier one's uncut points fell outside the compact grid's rows
+    (a negative cell: ValueError, or another row's cell)."""
+    from lidarcal.radiometry import halo as H
+    from lidarcal.radiometry.normals import grid_normals, normal_frame
+
+    rng = np.random.default_rng(3)
+
+    def band(n, s0, s1):          # a swath flown at 45 degrees: s along the track, u across it
+        s = np.sort(rng.uniform(s0, s1, n))
+        u = rng.uniform(-400, 400, n)
+        x, y = 1000 + (s - u) / np.sqrt(2), 2000 + (s + u) / np.sqrt(2)
+        return np.column_stack([x, y, 100 + 0.01 * x + rng.normal(0, 0.01, n)])
+
+    a, own, b = band(400, 50, 100), band(20000, 100, 150), band(20000, 150, 200)
+    cloud = np.vstack([a, own, b])
+    cell, lo, c0 = normal_frame(cloud)
+    line = SimpleNamespace(cell=cell, lo=lo, c0=c0)
+    chunks = [SimpleNamespace(i=i) for i in range(3)]
+    parts, cells = {}, {}
+    for c, p in zip(chunks, (a, own, b)):
+        p = np.asfortranarray(p)
+        parts[id(c)] = {0: (slice(None), p)}
+        cells[(id(c), 0)] = L.chunk_cells(p[:, :2], line)
+    near_a = L.near(cells[(id(chunks[0]), 0)], cells[(id(chunks[1]), 0)].lo - 1, cells[(id(chunks[1]), 0)].hi + 1)
+    assert 0 < near_a.size <= H._NEED * own.shape[0]          # the earlier neighbour alone would not cut
+    h = H.chunk_halo(chunks, chunks[1], 0, cells, parts)
+    assert h.width > 0                                         # the compact grid
+    assert h.parts[0][0].shape[0] < near_a.size                # the earlier neighbour cut too
+    got = H.window_normals(h, line)
+    want = grid_normals(cloud)[0][a.shape[0]:a.shape[0] + own.shape[0]]
+    assert np.isfinite(got).mean() > 0.9
+    assert np.array_equal(np.nan_to_num(got, nan=9.0), np.nan_to_num(want, nan=9.0))

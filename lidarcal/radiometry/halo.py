@@ -155,23 +155,29 @@ def chunk_halo(window, c, k, cells, parts) -> Halo:
     lo, hi = own.lo - 1, own.hi + 1
     wl, hl = int(hi[0] - lo[0]) + 1, int(hi[1] - lo[1]) + 1
     fits = _DENSE_CELLS > 0 and wl * hl <= max(_BOX_CELLS, 8 * n)
-    need = None
-    out, first = [], 0
+    found = []                     # (xyz, indices in the box or None for the chunk's own, cells)
     for x in window:
         if k not in parts[id(x)]:
             continue
         xyz = parts[id(x)][k][1]
         if x is c:
-            first = sum(a.shape[0] for a, _ in out)
-            out.append((xyz, own.ij))
+            found.append((xyz, None, own.ij))
             continue
         cx = cells[(id(x), k)]
         keep = near(cx, lo, hi)
-        if keep.size == 0:
+        if keep.size:
+            found.append((xyz, keep, take_rows(cx.ij, keep)))
+    # a line at an angle to the grid: every neighbour cut to the cells near the chunk's, decided
+    # on all of them (an uncut point outside the compact grid's rows would land in another cell)
+    need = None
+    if fits and any(keep is not None and keep.size > _NEED * n for _, keep, _ in found):
+        need = neighbourhood(own)
+    out, first = [], 0
+    for xyz, keep, ij in found:
+        if keep is None:
+            first = sum(a.shape[0] for a, _ in out)
+            out.append((xyz, ij))
             continue
-        ij = take_rows(cx.ij, keep)
-        if need is None and fits and keep.size > _NEED * n:     # a line at an angle to the grid
-            need = neighbourhood(own)
         if need is not None:
             m = np.take(need, (ij[:, 1] - lo[1]) * wl + (ij[:, 0] - lo[0]))
             if not m.all():
