@@ -34,7 +34,7 @@ def take_rows(a, idx) -> np.ndarray:
     column by column into a column-major result (numpy's take copies such an array whole
     first: 3.4 ms against 0.26 for 60,000 of 500,000 x 3). The same values; ``idx`` must be
     valid indices (a negative one counts from the end, as in ``np.take``; none is clipped)."""
-    if not a.flags.f_contiguous or a.flags.c_contiguous:
+    if a.shape[0] < 2 or a.strides[0] != a.itemsize:       # not column-major (or one row)
         return np.take(a, idx, axis=0)
     out = np.empty((a.shape[1], len(idx)), a.dtype).T
     for j in range(a.shape[1]):

@@ -507,10 +507,14 @@ def test_column_major_chunks_and_their_row_gathers(setup, tmp_path):
             idx = np.flatnonzero(np.arange(ca.n) % 7 == 3)
             assert take_rows(cb.xyz, idx).tobytes("F") == np.take(ca.xyz, idx, axis=0).tobytes("F")
             assert take_rows(ca.xyz, idx).flags.c_contiguous
-            pos = ca.xyz[::-1] * 0.5
-            out_a, out_b = np.empty_like(pos), np.empty_like(pos)
-            _subtract_rows(ca.xyz, pos, out_a)
-            _subtract_rows(cb.xyz, pos, out_b)
-            assert out_a.tobytes() == out_b.tobytes() == (ca.xyz - pos).tobytes()
+            for rows in (slice(None), slice(5, 3000)):       # a whole chunk, a block of its rows
+                pos = ca.xyz[rows][::-1] * 0.5
+                out_a, out_b = np.empty_like(pos), np.empty_like(pos)
+                _subtract_rows(ca.xyz[rows], pos, out_a)
+                _subtract_rows(cb.xyz[rows], pos, out_b)
+                assert out_a.tobytes() == out_b.tobytes() == (ca.xyz[rows] - pos).tobytes()
+                blk = cb.xyz[rows]
+                assert take_rows(blk, idx[idx < blk.shape[0]]).tobytes() == \
+                    np.take(np.ascontiguousarray(blk), idx[idx < blk.shape[0]], axis=0).tobytes()
     with pytest.raises(ValueError, match="order"):
         open_chunks(path, order="K")

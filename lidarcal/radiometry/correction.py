@@ -123,9 +123,10 @@ def _dot3(u, v, out, tmp):
 
 
 def _subtract_rows(u, v, out):
-    """``np.subtract(u, v, out=out)`` of (m, 3) arrays; column by column when ``u`` is column-major
-    (numpy runs a mixed-layout subtraction at a quarter of the speed)."""
-    if u.flags.f_contiguous and not u.flags.c_contiguous:
+    """``np.subtract(u, v, out=out)`` of (m, 3) arrays; column by column when each column of ``u``
+    is contiguous (a block of rows of a column-major array: numpy runs a mixed-layout subtraction
+    at a quarter of the speed)."""
+    if u.shape[0] > 1 and u.strides[0] == u.itemsize:
         for j in range(3):
             np.subtract(u[:, j], v[:, j], out=out[:, j])
     else:
