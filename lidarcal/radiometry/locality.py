@@ -44,6 +44,7 @@ class ChunkCells:
     hi: Optional[np.ndarray] = None
     bmin: Optional[np.ndarray] = None
     bmax: Optional[np.ndarray] = None
+    occupied: Optional[np.ndarray] = None    # (set by mark) the cells' bool grid over lo - 1 .. hi + 1
 
 
 NO_CELLS = ChunkCells(np.zeros((0, 2), np.int64))
@@ -119,6 +120,12 @@ def neighbourhood(cc: ChunkCells):
     only cells whose moments enter the chunk's 3 x 3 blocks. A flight line at an angle to the
     grid fills its box far less than one along an axis (a third at 37 degrees), and the points of
     the neighbouring chunks in the rest of the box enter no block."""
+    occ = cc.occupied if cc.occupied is not None else _occupied(cc)
+    return _dilate(occ).ravel()
+
+
+def _occupied(cc: ChunkCells):
+    """The chunk's cells as a bool grid (rows, columns) over their box plus one cell."""
     lo = cc.lo - 1
     wl, hl = int(cc.hi[0] - lo[0]) + 2, int(cc.hi[1] - lo[1]) + 2
     flat = cc.ij[:, 1] - lo[1]
@@ -127,7 +134,7 @@ def neighbourhood(cc: ChunkCells):
     flat -= lo[0]
     occ = np.zeros(wl * hl, bool)
     occ[flat] = True
-    return _dilate(occ.reshape(hl, wl)).ravel()
+    return occ.reshape(hl, wl)
 
 
 def _supercells(lo, hi, b0, g, size):
@@ -150,13 +157,8 @@ def mark(line, cc: ChunkCells):
     wb, hb = int(hi[0] - lo[0]) + 1, int(hi[1] - lo[1]) + 1
     if wb * hb > max(_MARK_BOX, ij.shape[0]):
         return _mark_points(line, ij)
-    flat = ij[:, 1] - lo[1]
-    flat *= wb
-    flat += ij[:, 0]
-    flat -= lo[0]
-    occ = np.zeros(wb * hb, bool)
-    occ[flat] = True
-    occ = occ.reshape(hb, wb)
+    cc.occupied = _occupied(cc)          # kept for the chunk's neighbourhood (its halo)
+    occ = cc.occupied[1:-1, 1:-1]
     bx, sx = _supercells(lo[0], hi[0], line.b0[0], line.g, w)
     by, sy = _supercells(lo[1], hi[1], line.b0[1], line.g, h)
     if sx.size < bx.size:
