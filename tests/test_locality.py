@@ -127,3 +127,33 @@ def test_halo_cuts_every_neighbour_when_one_needs_it():
     want = grid_normals(cloud)[0][a.shape[0]:a.shape[0] + own.shape[0]]
     assert np.isfinite(got).mean() > 0.9
     assert np.array_equal(np.nan_to_num(got, nan=9.0), np.nan_to_num(want, nan=9.0))
+
+
+@pytest.mark.parametrize("angle", [0.0, 30.0, 45.0, 80.0])
+def test_in_cells_finds_what_near_and_the_neighbourhood_find(angle):
+    """in_cells (fine blocks, a coarse summed-area table) gives the points, in order, and cells
+    that near() on the box followed by the neighbourhood's cut gives; box_count bounds near()."""
+    rng = np.random.default_rng(int(angle))
+    line = _line(cell=1.0, lo=(0.0, 0.0), span=(2000.0, 2000.0))
+    a = np.radians(angle)
+
+    def swath(n, s0, s1):
+        s, u = np.sort(rng.uniform(s0, s1, n)), rng.uniform(-300, 300, n)
+        return np.column_stack([1000 + s * np.sin(a) + u * np.cos(a), 1000 + s * np.cos(a) - u * np.sin(a)])
+
+    own = L.chunk_cells(swath(30_000, 0, 60), line)
+    lo, hi = own.lo - 1, own.hi + 1
+    wl, hl = int(hi[0] - lo[0]) + 1, int(hi[1] - lo[1]) + 1
+    need = L.neighbourhood(own)
+    cs = L.CellSet(need.reshape(hl, wl), lo)
+    for s0, s1, n in ((-60, 0, 30_000), (60, 120, 30_003), (500, 560, 1000), (-3, 3, 10)):
+        cx = L.chunk_cells(swath(n, s0, s1), line)
+        keep = L.near(cx, lo, hi)
+        assert keep.size <= L.box_count(cx, lo, hi) <= n
+        ij = cx.ij[keep]
+        want = keep[need[(ij[:, 1] - lo[1]) * wl + (ij[:, 0] - lo[0])]]
+        got, got_ij = L.in_cells(cx, cs)
+        assert want.size > 0 or s0 == 500             # the adjacent chunks reach the cells near it
+        np.testing.assert_array_equal(got, want)
+        np.testing.assert_array_equal(got_ij, cx.ij[want])
+    assert L.box_count(L.NO_CELLS, lo, hi) == 0

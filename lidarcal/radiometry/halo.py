@@ -19,7 +19,7 @@ from typing import Optional
 import numpy as np
 
 from ..arrays import col_min, take_rows
-from .locality import ChunkCells, near, neighbourhood
+from .locality import CellSet, ChunkCells, box_count, in_cells, near, neighbourhood
 from .normals import block_sums, block_sums_sparse, cell_columns, cell_moments, centred, normals_from_moments
 
 
@@ -155,35 +155,29 @@ def chunk_halo(window, c, k, cells, parts) -> Halo:
     lo, hi = own.lo - 1, own.hi + 1
     wl, hl = int(hi[0] - lo[0]) + 1, int(hi[1] - lo[1]) + 1
     fits = _DENSE_CELLS > 0 and wl * hl <= max(_BOX_CELLS, 8 * n)
-    found = []                     # (xyz, indices in the box or None for the chunk's own, cells)
+    # a line at an angle to the grid (the neighbours' blocks in the box hold more than _NEED of the
+    # chunk's points): every neighbour's points taken in the cells near the chunk's only
+    angled = fits and any(box_count(cells[(id(x), k)], lo, hi) > _NEED * n
+                          for x in window if x is not c and k in parts[id(x)])
+    need = neighbourhood(own) if angled else None
+    cs = CellSet(need.reshape(hl, wl), lo) if angled else None
+    out, first = [], 0
     for x in window:
         if k not in parts[id(x)]:
             continue
         xyz = parts[id(x)][k][1]
         if x is c:
-            found.append((xyz, None, own.ij))
+            first = sum(a.shape[0] for a, _ in out)
+            out.append((xyz, own.ij))
             continue
         cx = cells[(id(x), k)]
-        keep = near(cx, lo, hi)
+        if cs is not None:
+            keep, ij = in_cells(cx, cs)
+        else:
+            keep = near(cx, lo, hi)
+            ij = take_rows(cx.ij, keep)
         if keep.size:
-            found.append((xyz, keep, take_rows(cx.ij, keep)))
-    # a line at an angle to the grid: every neighbour cut to the cells near the chunk's, decided
-    # on all of them (an uncut point outside the compact grid's rows would land in another cell)
-    need = None
-    if fits and any(keep is not None and keep.size > _NEED * n for _, keep, _ in found):
-        need = neighbourhood(own)
-    out, first = [], 0
-    for xyz, keep, ij in found:
-        if keep is None:
-            first = sum(a.shape[0] for a, _ in out)
-            out.append((xyz, ij))
-            continue
-        if need is not None:
-            m = np.take(need, (ij[:, 1] - lo[1]) * wl + (ij[:, 0] - lo[0]))
-            if not m.all():
-                sel = np.flatnonzero(m)             # (a boolean index of a column-major array is slow)
-                keep, ij = np.take(keep, sel), take_rows(ij, sel)
-        out.append((take_rows(xyz, keep), ij))
+            out.append((take_rows(xyz, keep), ij))
     width, first_col = _compact_grid(need, wl, hl) if need is not None else (0, None)
     if width and not width * hl <= min(_COMPACT * wl * hl, max(_DENSE_CELLS, n)):
         width, first_col = 0, None

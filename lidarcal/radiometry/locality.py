@@ -7,7 +7,10 @@ of :data:`HALO_BLOCK` points. The boxes serve twice:
 
 - the halo (:func:`near`): the points of a neighbouring chunk within the box of a chunk's cells
   plus one cell are found among the blocks whose boxes meet it, not among all of its points
-  (in time order only the end of the chunk before and the start of the chunk after do);
+  (in time order only the end of the chunk before and the start of the chunk after do). For a
+  line at an angle to the grid the box holds most of the neighbours' points, and
+  :func:`in_cells` finds those in the cells near the chunk's among blocks of
+  :data:`FINE_BLOCK` points whose boxes meet a coarse grid of those cells;
 - the locality bitmap (:func:`mark`): the chunk's cells are marked on a dense grid over their
   box, one store a point, and that grid is reduced to the bitmap's super-cells (``g`` x ``g``
   cells) by ``np.logical_or.reduceat`` over its rows and columns; the per-point super-cell
@@ -45,6 +48,7 @@ class ChunkCells:
     bmin: Optional[np.ndarray] = None
     bmax: Optional[np.ndarray] = None
     occupied: Optional[np.ndarray] = None    # (set by mark) the cells' bool grid over lo - 1 .. hi + 1
+    fine: Optional[tuple] = None             # (by in_cells) the boxes of its blocks of FINE_BLOCK points
 
 
 NO_CELLS = ChunkCells(np.zeros((0, 2), np.int64))
@@ -112,6 +116,74 @@ def near(cc: ChunkCells, lo, hi) -> np.ndarray:
     stops = np.minimum((hit[np.concatenate((cut, [hit.size - 1]))] + 1) * HALO_BLOCK, n)
     keep = [np.flatnonzero(in_box(ij[a:b], lo, hi, 0, 0)) + a for a, b in zip(starts, stops)]
     return keep[0] if len(keep) == 1 else np.concatenate(keep)
+
+
+def box_count(cc: ChunkCells, lo, hi) -> int:
+    """How many points of ``cc`` the blocks whose boxes meet the box ``lo``..``hi`` hold (an upper
+    bound of :func:`near`'s count, from the boxes alone)."""
+    n = cc.ij.shape[0]
+    if n == 0:
+        return 0
+    bmin, bmax = cc.bmin, cc.bmax
+    hit = np.flatnonzero((bmin[:, 0] <= hi[0]) & (bmax[:, 0] >= lo[0]) & (bmin[:, 1] <= hi[1]) & (bmax[:, 1] >= lo[1]))
+    return int(np.sum(np.minimum((hit + 1) * HALO_BLOCK, n) - hit * HALO_BLOCK))
+
+
+FINE_BLOCK = 64            # points a block of in_cells' boxes (about 25 m of a scan line)
+COARSE = 8                 # cells a side of in_cells' coarse grid
+
+
+class CellSet:
+    """A chunk's neighbourhood (:func:`neighbourhood`, the bool grid ``need`` (hl, wl) over the
+    box from ``lo``) with a summed-area table of its ``COARSE`` x ``COARSE`` super-cells, to find
+    the points of a neighbouring chunk in it (:func:`in_cells`)."""
+
+    def __init__(self, need, lo):
+        self.need, self.lo = need, lo
+        hl, wl = need.shape
+        g = COARSE
+        ph, pw = -(-hl // g) * g, -(-wl // g) * g
+        pad = np.zeros((ph, pw), bool)
+        pad[:hl, :wl] = need
+        coarse = pad.reshape(ph // g, g, pw // g, g).any(axis=(1, 3))
+        self.sat = np.zeros((coarse.shape[0] + 1, coarse.shape[1] + 1), np.int32)
+        np.cumsum(np.cumsum(coarse, axis=0, dtype=np.int32), axis=1, out=self.sat[1:, 1:])
+
+
+def in_cells(cc: ChunkCells, cs: CellSet):
+    """``(indices, cells)`` of the points of ``cc`` (in order) whose cells are in the cell set
+    ``cs``: those of :func:`near` on its box whose cells are in its grid, found among the blocks
+    of :data:`FINE_BLOCK` points whose boxes meet one of its coarse super-cells (a flight line at
+    an angle to the grid: a chunk's box holds most of its neighbours' points, its cells few)."""
+    n = cc.ij.shape[0]
+    if cc.fine is None:
+        starts = np.arange(0, n, FINE_BLOCK)
+        cc.fine = tuple(f.reduceat(cc.ij[:, j], starts) for j in (0, 1) for f in (np.minimum, np.maximum))
+    i0, i1, j0, j1 = cc.fine
+    hl, wl = cs.need.shape
+    g, sat = COARSE, cs.sat
+    ch, cw = sat.shape[0] - 1, sat.shape[1] - 1
+    c0, c1 = np.clip((i0 - cs.lo[0]) // g, 0, cw), np.clip((i1 - cs.lo[0]) // g + 1, 0, cw)
+    r0, r1 = np.clip((j0 - cs.lo[1]) // g, 0, ch), np.clip((j1 - cs.lo[1]) // g + 1, 0, ch)
+    hit = np.flatnonzero((sat[r1, c1] - sat[r0, c1] - sat[r1, c0] + sat[r0, c0]) > 0)
+    if hit.size == 0:
+        return np.zeros(0, np.intp), np.zeros((0, 2), np.int64)
+    idx = (hit[:, None] * FINE_BLOCK + np.arange(FINE_BLOCK)).ravel()
+    if idx[-1] >= n:
+        idx = idx[idx < n]
+    i = np.take(cc.ij[:, 0], idx) - cs.lo[0]
+    j = np.take(cc.ij[:, 1], idx) - cs.lo[1]
+    ok = (i >= 0) & (i < wl) & (j >= 0) & (j < hl)
+    flat = j * wl
+    flat += i
+    flat[~ok] = 0
+    ok &= np.take(cs.need.ravel(), flat)
+    sel = np.flatnonzero(ok)
+    idx = np.take(idx, sel)
+    ij = np.empty((2, sel.size), np.int64).T
+    np.add(np.take(i, sel), cs.lo[0], out=ij[:, 0])
+    np.add(np.take(j, sel), cs.lo[1], out=ij[:, 1])
+    return idx, ij
 
 
 def neighbourhood(cc: ChunkCells):
