@@ -83,19 +83,12 @@ def chunk_cells(xy, line) -> ChunkCells:
     return ChunkCells(ij, col_min(bmin), col_max(bmax), bmin, bmax)
 
 
-def in_box(ij, lo, hi, first, count):
-    """``np.all((ij >= lo) & (ij <= hi), axis=1)`` column by column; the points
-    ``first:first + count`` are taken as inside without a test (a chunk's own points are)."""
-    inside = np.empty(ij.shape[0], bool)
-    inside[first:first + count] = True
-    for a, b in ((0, first), (first + count, ij.shape[0])):
-        if b > a:
-            part = ij[a:b]
-            m = inside[a:b]
-            np.greater_equal(part[:, 0], lo[0], out=m)
-            m &= part[:, 0] <= hi[0]
-            m &= part[:, 1] >= lo[1]
-            m &= part[:, 1] <= hi[1]
+def in_box(ij, lo, hi):
+    """``np.all((ij >= lo) & (ij <= hi), axis=1)``, column by column."""
+    inside = np.greater_equal(ij[:, 0], lo[0])
+    inside &= ij[:, 0] <= hi[0]
+    inside &= ij[:, 1] >= lo[1]
+    inside &= ij[:, 1] <= hi[1]
     return inside
 
 
@@ -106,15 +99,13 @@ def near(cc: ChunkCells, lo, hi) -> np.ndarray:
     n = ij.shape[0]
     if n == 0:
         return np.zeros(0, np.intp)
-    bmin, bmax = cc.bmin, cc.bmax
-    hit = (bmin[:, 0] <= hi[0]) & (bmax[:, 0] >= lo[0]) & (bmin[:, 1] <= hi[1]) & (bmax[:, 1] >= lo[1])
-    hit = np.flatnonzero(hit)
+    hit = _hits(cc, lo, hi)
     if hit.size == 0:
         return np.zeros(0, np.intp)
     cut = np.flatnonzero(np.diff(hit) != 1)              # runs of consecutive blocks
     starts = hit[np.concatenate(([0], cut + 1))] * HALO_BLOCK
     stops = np.minimum((hit[np.concatenate((cut, [hit.size - 1]))] + 1) * HALO_BLOCK, n)
-    keep = [np.flatnonzero(in_box(ij[a:b], lo, hi, 0, 0)) + a for a, b in zip(starts, stops)]
+    keep = [np.flatnonzero(in_box(ij[a:b], lo, hi)) + a for a, b in zip(starts, stops)]
     return keep[0] if len(keep) == 1 else np.concatenate(keep)
 
 
@@ -124,9 +115,14 @@ def box_count(cc: ChunkCells, lo, hi) -> int:
     n = cc.ij.shape[0]
     if n == 0:
         return 0
-    bmin, bmax = cc.bmin, cc.bmax
-    hit = np.flatnonzero((bmin[:, 0] <= hi[0]) & (bmax[:, 0] >= lo[0]) & (bmin[:, 1] <= hi[1]) & (bmax[:, 1] >= lo[1]))
+    hit = _hits(cc, lo, hi)
     return int(np.sum(np.minimum((hit + 1) * HALO_BLOCK, n) - hit * HALO_BLOCK))
+
+
+def _hits(cc: ChunkCells, lo, hi) -> np.ndarray:
+    """The blocks of ``cc`` whose boxes meet the box ``lo``..``hi``."""
+    bmin, bmax = cc.bmin, cc.bmax
+    return np.flatnonzero((bmin[:, 0] <= hi[0]) & (bmax[:, 0] >= lo[0]) & (bmin[:, 1] <= hi[1]) & (bmax[:, 1] >= lo[1]))
 
 
 FINE_BLOCK = 64            # points a block of in_cells' boxes (about 25 m of a scan line)
