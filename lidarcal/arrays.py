@@ -40,3 +40,16 @@ def take_rows(a, idx) -> np.ndarray:
     for j in range(a.shape[1]):
         np.take(a[:, j], idx, out=out[:, j], mode="wrap")    # unbuffered (numpy buffers "raise")
     return out
+
+
+def floor_cells(xy, origin, cell, out) -> np.ndarray:
+    """``floor((xy - origin) / cell)`` of the first two columns of ``xy`` into the integer (n, 2)
+    array ``out`` (either layout), column by column: the numbers of the broadcast expression, at
+    a third of its cost (an (n, 2) - (2,) broadcast runs n two-element loops)."""
+    f = np.empty(xy.shape[0])
+    for j in range(2):
+        np.subtract(xy[:, j], origin[j], out=f)
+        f /= cell
+        np.floor(f, out=f)
+        out[:, j] = f
+    return out

@@ -26,7 +26,7 @@ from typing import Optional
 
 import numpy as np
 
-from ..arrays import col_max, col_min
+from ..arrays import col_max, col_min, floor_cells
 
 HALO_BLOCK = 4096          # points a block of the chunks' cell boxes
 _MARK_BOX = 4_000_000      # cells: a chunk's occupancy grid up to this many (or one a point), else per point
@@ -58,14 +58,7 @@ def cells(xy, line) -> np.ndarray:
     """``floor((xy - line.lo) / line.cell) + 1`` as int64 (n, 2), column-major: the cells of the
     line's normal grid, one cell of border (:func:`lidarcal.radiometry.normals.grid_normals`'s
     grid, shifted)."""
-    n = xy.shape[0]
-    ij = np.empty((2, n), np.int64).T       # column-major: each column contiguous, as it is used
-    f = np.empty(n)
-    for j in range(2):        # column by column: an (n, 2) - (2,) broadcast runs two-element loops
-        np.subtract(xy[:, j], line.lo[j], out=f)
-        f /= line.cell
-        np.floor(f, out=f)
-        ij[:, j] = f
+    ij = floor_cells(xy, line.lo, line.cell, np.empty((2, xy.shape[0]), np.int64).T)   # column-major
     ij += 1
     return ij
 
@@ -76,11 +69,16 @@ def chunk_cells(xy, line) -> ChunkCells:
     n = ij.shape[0]
     if n == 0:
         return ChunkCells(ij)
-    starts = np.arange(0, n, HALO_BLOCK)
-    cols = [np.ascontiguousarray(ij[:, j]) for j in range(2)]
-    bmin = np.stack([np.minimum.reduceat(c, starts) for c in cols], axis=1)
-    bmax = np.stack([np.maximum.reduceat(c, starts) for c in cols], axis=1)
+    bmin, bmax = _block_boxes(ij, HALO_BLOCK)
     return ChunkCells(ij, col_min(bmin), col_max(bmax), bmin, bmax)
+
+
+def _block_boxes(ij, size):
+    """``(bmin, bmax)`` (nb, 2): the cell boxes of the consecutive blocks of ``size`` points."""
+    starts = np.arange(0, ij.shape[0], size)
+    bmin = np.stack([np.minimum.reduceat(ij[:, j], starts) for j in range(2)], axis=1)
+    bmax = np.stack([np.maximum.reduceat(ij[:, j], starts) for j in range(2)], axis=1)
+    return bmin, bmax
 
 
 def in_box(ij, lo, hi):
@@ -153,9 +151,8 @@ def in_cells(cc: ChunkCells, cs: CellSet):
     an angle to the grid: a chunk's box holds most of its neighbours' points, its cells few)."""
     n = cc.ij.shape[0]
     if cc.fine is None:
-        starts = np.arange(0, n, FINE_BLOCK)
-        cc.fine = tuple(f.reduceat(cc.ij[:, j], starts) for j in (0, 1) for f in (np.minimum, np.maximum))
-    i0, i1, j0, j1 = cc.fine
+        cc.fine = _block_boxes(cc.ij, FINE_BLOCK)
+    (i0, j0), (i1, j1) = (b.T for b in cc.fine)
     hl, wl = cs.need.shape
     g, sat = COARSE, cs.sat
     ch, cw = sat.shape[0] - 1, sat.shape[1] - 1

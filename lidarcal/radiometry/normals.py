@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..arrays import blocks, col_max, col_min
+from ..arrays import blocks, col_max, col_min, floor_cells
 from ..errors import InputError
 
 FRAME_POINTS = 1_000_000     # the head of a cloud that fixes its normal grid (module docstring)
@@ -47,16 +47,9 @@ def default_cell_from_sample(sub, step, points_per_cell=4.0) -> float:
     mn, mx = col_min(sub), col_max(sub)
     span = np.maximum(mx - mn, 1e-6)
     cell = max(float(np.sqrt(points_per_cell * span[0] * span[1] / max(m, 1))), 1e-3)
-    # refine with the occupied area at that cell size (voids do not count as area); the cells
-    # floor((sub - mn) / cell) column by column (the same numbers as the broadcast)
-    f = np.empty(m)
-    cols = []
-    for j in range(2):
-        np.subtract(sub[:, j], mn[j], out=f)
-        f /= cell
-        np.floor(f, out=f)
-        cols.append(f.astype(np.int64))
-    i, j = cols
+    # refine with the occupied area at that cell size (voids do not count as area)
+    ij = floor_cells(sub, mn, cell, np.empty((2, m), np.int64).T)      # columns contiguous
+    i, j = ij[:, 0], ij[:, 1]
     w = int(i.max()) + 1
     j *= w
     j += i
@@ -104,13 +97,7 @@ def grid_normals(xyz, cell: float = None, min_points: int = 5, max_rms: float = 
     if n == 0:
         raise InputError("no points: cannot estimate surface normals of an empty cloud")
     cell, origin, c0 = normal_frame(xyz, cell, points_per_cell)
-    ij = np.empty((n, 2), np.int64)
-    f = np.empty(n)
-    for j in range(2):          # floor((xy - origin) / cell), column by column (the same numbers)
-        np.subtract(xyz[:, j], origin[j], out=f)
-        f /= cell
-        np.floor(f, out=f)
-        ij[:, j] = f
+    ij = floor_cells(xyz, origin, cell, np.empty((n, 2), np.int64))
     ij -= col_min(ij) - 1                                       # 1-cell border for the 3x3 block
     w = int(ij[:, 0].max()) + 2
     h = int(ij[:, 1].max()) + 2

@@ -204,7 +204,7 @@ class _Pipeline:
         if self.enabled:
             import concurrent.futures as cf
 
-            self._ex = cf.ThreadPoolExecutor(max_workers=2)
+            self._ex = cf.ThreadPoolExecutor(max_workers=1)      # the writes (the reads: read_ahead)
         return self
 
     def read_ahead(self, it, depth: int = 2):
